@@ -1,0 +1,107 @@
+"""Injected clocks: one fixed-rate loop runs in real time, accelerated or lock-step.
+
+Every process of a launched run builds the same clock from two numbers on its
+command line, ``--speed`` and ``--epoch``::
+
+    clock = ScaledClock(speed, epoch)       # epoch: a time.monotonic() reading (s)
+    clock.now()                             # clock seconds = (monotonic() - epoch) * speed
+    clock.sleep_until(t)                    # block until now() >= t (clock seconds)
+
+``time.monotonic()`` is CLOCK_MONOTONIC on Linux, one system-wide counter, so the
+same epoch gives the same clock in every process.  ``RealClock`` is the speed-1
+case.  ``LockstepClock`` is virtual time for tests: ``sleep_until`` jumps the
+clock forward instead of waiting, so a loop runs as fast as the CPU allows while
+seeing perfectly periodic deadlines (``advance`` moves it by hand).
+
+Clock seconds are *simulated* seconds; ``to_wall(dt)`` converts a clock interval
+into wall seconds (divide by the speed), used for loop-timing statistics.
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+# Sleep in one go up to this much before a deadline, then spin on short sleeps;
+# time.sleep on Linux overshoots by ~50-100 us, which is within the jitter budget.
+_SPIN_MARGIN = 0.0002
+
+
+class Clock:
+    speed: float = 1.0
+
+    def now(self) -> float:
+        raise NotImplementedError
+
+    def sleep_until(self, t: float) -> None:
+        raise NotImplementedError
+
+    def to_wall(self, dt: float) -> float:
+        return dt / self.speed
+
+    def describe(self) -> dict:
+        return {"kind": type(self).__name__, "speed": self.speed}
+
+
+class ScaledClock(Clock):
+    """Clock seconds = (time.monotonic() - epoch) * speed, shared across processes."""
+
+    def __init__(self, speed: float = 1.0, epoch: float | None = None):
+        if not speed > 0:
+            raise ValueError(f"speed must be > 0, got {speed!r}")
+        self.speed = float(speed)
+        self.epoch = time.monotonic() if epoch is None else float(epoch)
+
+    def now(self) -> float:
+        return (time.monotonic() - self.epoch) * self.speed
+
+    def sleep_until(self, t: float) -> None:
+        wall_deadline = self.epoch + t / self.speed
+        while True:
+            rest = wall_deadline - time.monotonic()
+            if rest <= 0:
+                return
+            time.sleep(rest - _SPIN_MARGIN if rest > 2 * _SPIN_MARGIN else rest)
+
+    def describe(self) -> dict:
+        return {"kind": type(self).__name__, "speed": self.speed, "epoch": self.epoch}
+
+
+class RealClock(ScaledClock):
+    """Real time: ScaledClock with speed 1."""
+
+    def __init__(self, epoch: float | None = None):
+        super().__init__(1.0, epoch)
+
+
+class LockstepClock(Clock):
+    """Virtual time for tests: sleep_until(t) jumps to t at once (never backwards).
+
+    Thread-safe; ``advance(dt)`` moves time by hand.  ``cost`` (clock seconds) is
+    added to the time at every ``now()`` call, to emulate execution time in tests
+    of overrun handling.
+    """
+
+    def __init__(self, start: float = 0.0, speed: float = 1.0):
+        self._t = float(start)
+        self.speed = float(speed)
+        self.cost = 0.0
+        self._lock = threading.Lock()
+
+    def now(self) -> float:
+        with self._lock:
+            self._t += self.cost
+            return self._t
+
+    def sleep_until(self, t: float) -> None:
+        with self._lock:
+            if t > self._t:
+                self._t = t
+
+    def advance(self, dt: float) -> None:
+        with self._lock:
+            self._t += dt
+
+
+def from_args(speed: float, epoch: float | None) -> ScaledClock:
+    """The clock a process builds from its --speed/--epoch options."""
+    return RealClock(epoch) if speed == 1.0 else ScaledClock(speed, epoch)
