@@ -1,0 +1,233 @@
+"""metrics.json from trajectory arrays (vectorised numpy; no I/O).
+
+The structure of :func:`compute_metrics` is fixed (other tools read it)::
+
+    {"scenario", "sim_time", "wall_time", "collisions", "min_obstacle_clearance",
+     "min_robot_distance", "robots": {"<id>": {...}}}
+
+plus extra keys documented at :func:`compute_metrics`.  Values are plain Python
+numbers / bools / ``None`` (never NaN or inf), so ``json.dumps(..., allow_nan=False)``
+works directly.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any, Mapping
+
+import numpy as np
+
+from formation.report import Grid, grid_from_rows
+from formation.scenario import Scenario
+
+
+def wrap_angle(a: Any) -> np.ndarray:
+    """Wrap angles to (-pi, pi]."""
+    a = np.asarray(a, dtype=float)
+    w = np.mod(a + math.pi, 2 * math.pi) - math.pi     # [-pi, pi)
+    return np.where(w == -math.pi, math.pi, w)
+
+
+def tracking_errors(x_ref: Any, y_ref: Any, theta_ref: Any, x: Any, y: Any, theta: Any
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robot-frame tracking errors (e1, e2, e3) of eq. (17); e3 wrapped to (-pi, pi]."""
+    ex = np.asarray(x_ref, float) - np.asarray(x, float)
+    ey = np.asarray(y_ref, float) - np.asarray(y, float)
+    th = np.asarray(theta, float)
+    c, s = np.cos(th), np.sin(th)
+    return c * ex + s * ey, -s * ex + c * ey, wrap_angle(np.asarray(theta_ref, float) - th)
+
+
+def slot_positions(x: Any, y: Any, theta: Any, separation: float, bearing: float,
+                   castor_offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """The follower's slot (eq. 22) from its leader's pose (x, y, theta); separation and
+    bearing may be arrays broadcasting against the pose arrays."""
+    x, y, th = (np.asarray(a, float) for a in (x, y, theta))
+    d = castor_offset
+    l, psi = np.asarray(separation, float), np.asarray(bearing, float)
+    return (x - d * np.cos(th) + l * np.cos(psi + th),
+            y - d * np.sin(th) + l * np.sin(psi + th))
+
+
+def formation_errors(scn: Scenario, grid: Grid) -> dict[int, np.ndarray]:
+    """Follower id -> (T,) distance from the follower to its eq.-(22) slot, computed from its
+    leader's TRUE pose at the same tick (chains: the leader is ``spec.leader``)."""
+    followers = [s for s in scn.robots if s.role == "follower"]
+    if not followers:
+        return {}
+    d = float(scn.robot.get("castor_offset", 0.0))
+    j = np.array([grid.col(s.id) for s in followers])
+    i = np.array([grid.col(s.leader) for s in followers])
+    sep = np.array([s.separation for s in followers], dtype=float)
+    psi = np.array([s.bearing for s in followers], dtype=float)
+    sx, sy = slot_positions(grid["x"][:, i], grid["y"][:, i], grid["theta"][:, i], sep, psi, d)
+    err = np.hypot(grid["x"][:, j] - sx, grid["y"][:, j] - sy)          # (T, F)
+    return {s.id: err[:, k] for k, s in enumerate(followers)}
+
+
+def obstacle_positions(scn: Scenario, t: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Obstacle centres at times t: cx, cy of shape (T, M) and radii (M,); centre = c0 + v t."""
+    t = np.asarray(t, dtype=float).reshape(-1, 1)
+    if not scn.obstacles:
+        return np.zeros((len(t), 0)), np.zeros((len(t), 0)), np.zeros(0)
+    c0 = np.array([o.center for o in scn.obstacles], dtype=float)
+    vel = np.array([o.velocity for o in scn.obstacles], dtype=float)
+    r = np.array([o.radius for o in scn.obstacles], dtype=float)
+    return c0[:, 0] + vel[:, 0] * t, c0[:, 1] + vel[:, 1] * t, r
+
+
+def _events(overlap: np.ndarray) -> np.ndarray:
+    """Number of transitions into overlap along axis 0 (overlap at the first tick counts)."""
+    if overlap.shape[0] == 0:
+        return np.zeros(overlap.shape[1:], dtype=np.int64)
+    ev = overlap[0].astype(np.int64)
+    ev += np.count_nonzero(overlap[1:] & ~overlap[:-1], axis=0)
+    return ev
+
+
+def chattering_index(tau: Any, t: Any) -> float:
+    """Torque sign changes per second.  Samples with ``|tau| < 1e-6`` are ignored (a sign
+    change across a run of zeros counts once); the duration is ``t[-1] - t[0]``."""
+    tau = np.asarray(tau, dtype=float).reshape(-1)
+    t = np.asarray(t, dtype=float).reshape(-1)
+    if len(t) < 2 or not t[-1] > t[0]:
+        return 0.0
+    sig = np.sign(tau[np.abs(tau) >= 1e-6])
+    changes = int(np.count_nonzero(sig[1:] != sig[:-1]))
+    return changes / float(t[-1] - t[0])
+
+
+def _num(v: Any) -> float | None:
+    """numpy scalar -> float, NaN/inf -> None (JSON null)."""
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _rms(a: np.ndarray) -> np.ndarray:
+    """RMS along axis 0 ignoring NaN (missing samples); all-NaN / empty -> NaN."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        sq = np.square(a)
+        out = np.sqrt(np.mean(sq, axis=0))
+        if np.isnan(out).any():             # only irregular logs pay for nanmean
+            out = np.sqrt(np.nanmean(sq, axis=0))
+        return out
+
+
+def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float) -> dict[str, Any]:
+    """Metrics of one run.
+
+    Fixed keys: ``scenario``, ``sim_time`` (last t), ``wall_time``, ``collisions`` (contact
+    EVENTS = transitions into overlap, robot-obstacle plus robot-robot pairs),
+    ``min_obstacle_clearance`` (body circle to obstacle circle, negative = overlap; null
+    without obstacles), ``min_robot_distance`` (body surface to body surface, i.e. centre
+    distance - 2 body_radius; null with one robot), ``robots``: per id (string) ``role``,
+    ``rmse_x``, ``rmse_y``, ``rmse_theta`` (eq. 56, reference - actual, all ticks, theta
+    error wrapped), ``min_obstacle_clearance``, ``torque_rms`` (RMS over both wheels and
+    all ticks); leaders: ``reached_goal``, ``time_to_goal`` (first t within
+    goal_tolerance, else null); followers: ``formation_error_rms``/``_max`` (distance to
+    the eq.-22 slot from the leader's true pose).
+
+    Extra keys: ``real_time_factor``, ``ticks``, ``collisions_obstacle``,
+    ``collisions_robot``, ``min_robot_center_distance``; per robot ``min_robot_distance``
+    (to any other robot, body surfaces), ``chattering_index`` (mean over the two wheels,
+    sign changes per second), ``final_distance_to_goal`` (leaders).
+    """
+    ids = [r.id for r in scn.robots]
+    grid = grid_from_rows(cols, ids)
+    t = grid.t
+    T, N = len(t), len(ids)
+    body = float(scn.robot["body_radius"])
+    X, Y = grid["x"], grid["y"]
+
+    # --- tracking (eq. 56) ---
+    ex = grid["x_ref"] - X
+    ey = grid["y_ref"] - Y
+    eth = wrap_angle(grid["theta_ref"] - grid["theta"])
+    rmse_x, rmse_y, rmse_th = _rms(ex), _rms(ey), _rms(eth)
+    tau_rms = np.sqrt((_rms(grid["tau_right"]) ** 2 + _rms(grid["tau_left"]) ** 2) / 2)
+
+    # --- robot-obstacle clearance and contact events ---
+    min_clear = np.full(N, np.inf)
+    coll_obs = 0
+    if scn.obstacles and T:
+        cx, cy, rad = obstacle_positions(scn, t)
+        for k in range(len(rad)):
+            dx = X - cx[:, k:k + 1]
+            dy = Y - cy[:, k:k + 1]
+            d2 = dx * dx
+            d2 += dy * dy
+            m = np.sqrt(np.fmin.reduce(d2, axis=0)) - (body + rad[k])
+            min_clear = np.fmin(min_clear, m)
+            if (m < 0).any():
+                coll_obs += int(_events(d2 < (body + rad[k]) ** 2).sum())
+
+    # --- robot-robot distance and contact events ---
+    # (N, T) contiguous copies: row slices are contiguous, reductions along axis 1
+    Xr, Yr = np.ascontiguousarray(X.T), np.ascontiguousarray(Y.T)
+    min_pair_d2 = np.full(N, np.inf)      # per robot, squared centre distance to any other
+    coll_rob = 0
+    lim2 = (2 * body) ** 2
+    if T:
+        for i in range(N - 1):
+            dx = Xr[i + 1:] - Xr[i]
+            dy = Yr[i + 1:] - Yr[i]
+            d2 = dx * dx
+            d2 += dy * dy
+            m = np.fmin.reduce(d2, axis=1)                  # (N-i-1,)
+            min_pair_d2[i] = np.fmin(min_pair_d2[i], np.fmin.reduce(m))
+            min_pair_d2[i + 1:] = np.fmin(min_pair_d2[i + 1:], m)
+            touching = np.nonzero(m < lim2)[0]              # events only where contact occurs
+            if len(touching):
+                coll_rob += int(_events((d2[touching] < lim2).T).sum())
+    min_center = np.sqrt(min_pair_d2)
+
+    # --- formation ---
+    ferr = formation_errors(scn, grid)
+
+    # --- goals ---
+    tol = float(scn.planner["goal_tolerance"])
+    robots: dict[str, dict[str, Any]] = {}
+    for k, spec in enumerate(scn.robots):
+        r: dict[str, Any] = {
+            "role": spec.role,
+            "rmse_x": _num(rmse_x[k]),
+            "rmse_y": _num(rmse_y[k]),
+            "rmse_theta": _num(rmse_th[k]),
+        }
+        if spec.role == "leader":
+            dist = np.hypot(X[:, k] - spec.goal[0], Y[:, k] - spec.goal[1])
+            hit = np.nonzero(dist <= tol)[0]
+            r["reached_goal"] = bool(len(hit))
+            r["time_to_goal"] = _num(t[hit[0]]) if len(hit) else None
+            finite = dist[np.isfinite(dist)]
+            r["final_distance_to_goal"] = _num(finite[-1]) if len(finite) else None
+        else:
+            e = ferr[spec.id]
+            r["formation_error_rms"] = _num(_rms(e))
+            r["formation_error_max"] = _num(np.fmax.reduce(e)) if T else None
+        r["min_obstacle_clearance"] = _num(min_clear[k])
+        r["torque_rms"] = _num(tau_rms[k])
+        r["min_robot_distance"] = _num(min_center[k] - 2 * body)
+        r["chattering_index"] = _num(0.5 * (chattering_index(grid["tau_right"][:, k], t)
+                                             + chattering_index(grid["tau_left"][:, k], t)))
+        robots[str(spec.id)] = r
+
+    sim_time = _num(t[-1]) if T else 0.0
+    wall = float(wall_time)
+    overall_center = np.min(min_center) if N else np.inf
+    return {
+        "scenario": scn.name,
+        "sim_time": sim_time,
+        "wall_time": wall,
+        "collisions": coll_obs + coll_rob,
+        "min_obstacle_clearance": _num(np.min(min_clear)) if N else None,
+        "min_robot_distance": _num(overall_center - 2 * body),
+        "robots": robots,
+        # extra keys
+        "real_time_factor": _num(sim_time / wall) if wall > 0 and sim_time is not None else None,
+        "ticks": T,
+        "collisions_obstacle": coll_obs,
+        "collisions_robot": coll_rob,
+        "min_robot_center_distance": _num(overall_center),
+    }
