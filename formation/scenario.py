@@ -78,7 +78,7 @@ SECTIONS: dict[str, dict[str, tuple[str, Any]]] = {
     "follower": {
         "safety_margin": ("float0", 0.3),      # m kept between body surfaces (obstacles, robots)
         "k_slot": ("float+", 1.0),             # slot-approach gain (1/s)
-        "max_speed": ("float+", 0.8),          # m/s, follower reference speed limit
+        "max_speed": ("float+", 1.0),          # m/s, follower reference speed limit
         "max_turn_rate": ("float+", 2.0),
         "max_accel": ("float+", 1.0),
     },

@@ -1,0 +1,104 @@
+"""Agent: one robot's whole control core, free of I/O.
+
+leader:   LeaderPlanner (APF + vortex)  -> reference
+follower: FollowerPlanner (l-psi slot + safety filter) -> reference
+both:     Kanayama (eq. 17-20) -> v_c;  SlidingModeController (eq. 38-44, 55) -> wheel torques
+
+The simulator and the robot process call the same ``Agent.step``; only what feeds it
+(true state in lock-step, or CAN feedback and Zenoh samples) differs.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .kanayama import kanayama, tracking_error
+from .params import RobotParams
+from .planner import LeaderPlanner
+from .sliding_mode import SlidingModeController
+from .slot import FollowerPlanner
+
+REST_SPEED = 0.02        # m/s and rad/s below which a robot counts as at rest
+SLOT_TOLERANCE = 0.1     # m, a follower this close to its slot (and at rest) is done
+
+
+@dataclass(frozen=True)
+class State:
+    x: float
+    y: float
+    theta: float
+    v: float = 0.0
+    w: float = 0.0
+
+
+@dataclass(frozen=True)
+class Command:
+    tau_right: float
+    tau_left: float
+    ref: State
+    s1: float
+    s2: float
+    done: bool
+
+
+class Agent:
+    def __init__(self, spec, params: RobotParams, control: dict, planner_cfg: dict,
+                 follower_cfg: dict, leader_clearance: float = 0.0,
+                 leader_reach: float = 0.0):
+        self.id = spec.id
+        self.role = spec.role
+        self.params = params
+        self.control = control
+        self.dt_nominal = 1.0 / control["rate_hz"]
+        if spec.role == "leader":
+            self.planner = LeaderPlanner(spec.start, spec.goal, planner_cfg,
+                                         clearance=params.body_radius + leader_clearance,
+                                         reach=leader_reach,
+                                         follower_speed=follower_cfg["max_speed"],
+                                         follower_accel=follower_cfg["max_accel"])
+            self.goal_tolerance = planner_cfg["goal_tolerance"]
+        else:
+            self.planner = FollowerPlanner(spec.start, spec.separation, spec.bearing,
+                                           follower_cfg, params.body_radius,
+                                           params.castor_offset)
+        self.smc = SlidingModeController(params, control["beta"], control["k_v"],
+                                         control["k_w"], control["epsilon"],
+                                         control["switching"], control["anti_windup"])
+        self.last_t: float | None = None
+
+    @classmethod
+    def from_scenario(cls, scn, robot_id: int) -> "Agent":
+        spec = scn.robot_by_id(robot_id)
+        # the leader keeps room for its formation: the lateral reach of its slots
+        # and turns no faster than its followers' slots can be followed
+        lateral = reach = 0.0
+        for r in scn.robots:
+            if r.role == "follower" and r.leader == spec.id:
+                lateral = max(lateral, abs(r.separation * math.sin(r.bearing)))
+                reach = max(reach, r.separation)
+        return cls(spec, RobotParams.nominal(scn), scn.control, scn.planner, scn.follower,
+                   leader_clearance=lateral if spec.role == "leader" else 0.0,
+                   leader_reach=reach)
+
+    def step(self, t: float, own: State, leader: State | None = None,
+             obstacles=None, neighbours=None) -> Command:
+        dt = 0.0 if self.last_t is None else max(0.0, t - self.last_t)
+        self.last_t = t
+        if self.role == "leader":
+            xr, yr, thr, vr, wr = self.planner.step(obstacles, dt)
+            done = (self.planner.arrived and abs(own.v) < REST_SPEED and abs(own.w) < REST_SPEED
+                    and math.hypot(own.x - self.planner.gx, own.y - self.planner.gy)
+                    <= self.goal_tolerance)
+        else:
+            if leader is None:
+                raise ValueError(f"follower {self.id} needs its leader's state")
+            xr, yr, thr, vr, wr = self.planner.step(leader, obstacles, neighbours, dt)
+            sx, sy = self.planner.slot(leader)
+            done = (abs(own.v) < REST_SPEED and abs(own.w) < REST_SPEED
+                    and abs(leader.v) < REST_SPEED
+                    and math.hypot(own.x - sx, own.y - sy) <= SLOT_TOLERANCE)
+        c = self.control
+        e1, e2, e3 = tracking_error(xr, yr, thr, own.x, own.y, own.theta)   # (17)
+        v_c, w_c = kanayama(e1, e2, e3, vr, wr, c["k1"], c["k2"], c["k3"])   # (20)
+        tau_r, tau_l, s1, s2 = self.smc.step(v_c, w_c, own.v, own.w, dt)    # (55)
+        return Command(tau_r, tau_l, State(xr, yr, thr, vr, wr), s1, s2, done)

@@ -1,0 +1,106 @@
+"""Wheel-torque dynamics of the differential-drive robot (paper eq. 30, 35-37, 45-47).
+
+State per robot: ``[x, y, theta, v, w]``; input ``tau = [tau_right, tau_left]`` (N m).
+With the centre of mass on the axle (d = 0) the reduced dynamics are
+``v' = E tau + delta`` (eq. 47) with ``E = Mbar^-1 Bbar`` (eq. 37).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .params import RobotParams
+
+
+def input_matrix(p: RobotParams) -> np.ndarray:
+    """E of eq. (37): maps [tau_r, tau_l] to [v', w']."""
+    m, inertia, big_r, r = p.mass, p.inertia, p.half_wheelbase, p.wheel_radius
+    return np.array([[1.0 / (m * r), 1.0 / (m * r)],
+                     [big_r / (inertia * r), -big_r / (inertia * r)]])
+
+
+def input_matrix_inverse(p: RobotParams) -> np.ndarray:
+    """E^-1 as written under eq. (43): (r / 2R) [[R m, I], [R m, -I]]."""
+    m, inertia, big_r, r = p.mass, p.inertia, p.half_wheelbase, p.wheel_radius
+    return (r / (2.0 * big_r)) * np.array([[big_r * m, inertia], [big_r * m, -inertia]])
+
+
+def wheel_speeds(v, w, p: RobotParams):
+    """Body (v, w) -> wheel angular speeds (right, left) in rad/s."""
+    r, big_r = p.wheel_radius, p.half_wheelbase
+    return (v + big_r * w) / r, (v - big_r * w) / r
+
+
+def body_velocity(omega_right, omega_left, p: RobotParams):
+    """Wheel angular speeds (rad/s) -> body (v, w): v = r(w_r + w_l)/2, w = r(w_r - w_l)/2R."""
+    r, big_r = p.wheel_radius, p.half_wheelbase
+    return r * (omega_right + omega_left) / 2.0, r * (omega_right - omega_left) / (2.0 * big_r)
+
+
+class Disturbance:
+    """Bounded additive disturbance delta(t) on (v', w') (eq. 46): |delta_i| <= amplitude.
+
+    Two sinusoids per channel with seeded random phases and periods near ``period``.
+    """
+
+    def __init__(self, n: int, amplitude: float, period: float, seed: int):
+        rng = np.random.default_rng(seed)
+        self.amplitude = amplitude
+        self.phase = rng.uniform(0, 2 * math.pi, size=(n, 2, 2))
+        self.omega = 2 * math.pi / (period * rng.uniform(0.7, 1.3, size=(n, 2, 1))
+                                    * np.array([1.0, 0.37]))
+
+    def __call__(self, t: float) -> np.ndarray:
+        if self.amplitude == 0.0:
+            return np.zeros(self.phase.shape[:2])
+        s = np.sin(self.omega * t + self.phase)          # (n, 2 channels, 2 sinusoids)
+        return self.amplitude * (0.6 * s[..., 0] + 0.4 * s[..., 1])
+
+
+class Plant:
+    """The true robots, all of them, vectorised: the only holder of ground truth.
+
+    ``step(tau, dt, t)`` holds the wheel torques (clipped to the true torque limit) and
+    the disturbance over ``dt`` and integrates v, w exactly and the pose with the midpoint
+    rule on ``substeps`` sub-intervals (eq. 30 with d = 0, eq. 47).
+    """
+
+    def __init__(self, params: RobotParams, starts, disturbance: float = 0.0,
+                 disturbance_period: float = 7.0, seed: int = 0, substeps_per_s: float = 1000.0):
+        starts = np.asarray(starts, dtype=float).reshape(-1, 3)
+        self.n = len(starts)
+        self.params = params
+        self.E = input_matrix(params)
+        self.state = np.zeros((self.n, 5))
+        self.state[:, :3] = starts
+        self.disturbance = Disturbance(self.n, disturbance, disturbance_period, seed)
+        self.substeps_per_s = substeps_per_s
+        self.applied = np.zeros((self.n, 2))
+
+    @classmethod
+    def from_scenario(cls, scn) -> "Plant":
+        return cls(RobotParams.true(scn), [r.start for r in scn.robots],
+                   disturbance=scn.plant["disturbance"],
+                   disturbance_period=scn.plant["disturbance_period"], seed=scn.seed,
+                   substeps_per_s=scn.plant["physics_rate_hz"])
+
+    def step(self, tau, dt: float, t: float = 0.0) -> np.ndarray:
+        lim = self.params.max_wheel_torque
+        tau = np.clip(np.asarray(tau, dtype=float).reshape(self.n, 2), -lim, lim)
+        self.applied = tau
+        acc = tau @ self.E.T + self.disturbance(t)       # (n, 2): v', w'  (eq. 47)
+        k = max(1, int(round(dt * self.substeps_per_s)))
+        h = dt / k
+        s = self.state
+        # midpoints of the k sub-intervals; v, w are linear in time, theta quadratic
+        tm = (np.arange(k) + 0.5) * h                     # (k,)
+        v_m = s[:, 3:4] + acc[:, 0:1] * tm                # (n, k)
+        th_m = s[:, 2:3] + s[:, 4:5] * tm + 0.5 * acc[:, 1:2] * tm * tm
+        s[:, 0] += h * np.sum(v_m * np.cos(th_m), axis=1)
+        s[:, 1] += h * np.sum(v_m * np.sin(th_m), axis=1)
+        s[:, 2] += s[:, 4] * dt + 0.5 * acc[:, 1] * dt * dt
+        s[:, 3] += acc[:, 0] * dt
+        s[:, 4] += acc[:, 1] * dt
+        s[:, 2] = (s[:, 2] + math.pi) % (2 * math.pi) - math.pi
+        return s

@@ -1,0 +1,136 @@
+"""Leader path planner: incremental artificial potential field with a vortex term (section 2).
+
+Every tick the planner evaluates the field at its reference pose and advances that
+reference like a unicycle; the result is the leader's reference (x, y, theta, v, w).
+
+* attractive field, parabolic within 1 m of the goal and conic beyond (eq. 4, 9);
+* Khatib repulsion from each obstacle within the influence distance rho_0 of the
+  (inflated) body surfaces, multiplied by the GNRON factor (rho_g / rho_0)^2 when the
+  goal is nearer than rho_0, so the goal stays reachable beside an obstacle;
+* moving obstacles are repelled from their position at the time of closest approach
+  (within a 3 s horizon);
+* vortex (De Luca & Oriolo): the repulsive force rotated by 90 degrees, in one rotation
+  sense that is chosen when the robot enters the influence of an obstacle cluster and
+  held until it has left all of them -- so the robot walks round a wall instead of
+  stalling in the local minimum in front of it;
+* eq. (11): v = k_p (u . heading), w = k_theta (atan2(u) - theta), clipped to the
+  speed and turn-rate limits and rate-limited (max_accel, angular acceleration).
+"""
+from __future__ import annotations
+
+import math
+
+from .kanayama import wrap
+
+HORIZON = 3.0            # s, look-ahead for moving obstacles
+ANGULAR_ACCEL = 3.0      # rad/s^2, reference angular-acceleration limit
+
+
+class LeaderPlanner:
+    def __init__(self, start, goal, cfg: dict, clearance: float, reach: float = 0.0,
+                 follower_speed: float = 1.0, follower_accel: float = 1.0):
+        """``clearance``: radius kept clear around the reference path (body + formation).
+
+        ``reach``: the largest separation of a follower.  Turning the leader at w moves a
+        slot at w * reach, so the turn rate and angular acceleration are limited to what
+        the followers can follow (``follower_speed``, ``follower_accel``).
+        """
+        self.x, self.y, self.theta = (float(v) for v in start)
+        self.v = self.w = 0.0
+        self.gx, self.gy = goal
+        self.cfg = cfg
+        self.clearance = clearance
+        self.reach = reach
+        self.follower_speed = follower_speed
+        self.angular_accel = ANGULAR_ACCEL
+        if reach > 0:
+            self.angular_accel = min(ANGULAR_ACCEL, 0.5 * follower_accel / reach)
+        self.sense = 0            # vortex rotation sense: 0 = free, +1 ccw, -1 cw
+        self.stalled_time = 0.0
+        self.arrived = False
+
+    def field(self, obstacles) -> tuple[float, float]:
+        """Desired Cartesian velocity u (m/s) at the reference position (eq. 9 + vortex)."""
+        c = self.cfg
+        ex, ey = self.gx - self.x, self.gy - self.y
+        dist = math.hypot(ex, ey)
+        if dist <= 1.0:
+            fx, fy = c["k_att"] * ex, c["k_att"] * ey
+        else:
+            fx, fy = c["k_att"] * ex / dist, c["k_att"] * ey / dist
+        rho0 = c["influence"]
+        rx = ry = 0.0            # sum of repulsive (radial) forces
+        side = 0.0               # which side of the goal line the active obstacles lie on
+        active = False
+        centers, radii, vels = obstacles
+        vx, vy = self.v * math.cos(self.theta), self.v * math.sin(self.theta)
+        for (cx, cy), ro, (ovx, ovy) in zip(centers.tolist(), radii.tolist(), vels.tolist()):
+            if ovx or ovy:       # moving: position at closest approach within the horizon
+                px, py = cx - self.x, cy - self.y
+                dvx, dvy = ovx - vx, ovy - vy
+                dv2 = dvx * dvx + dvy * dvy
+                tca = min(HORIZON, max(0.0, -(px * dvx + py * dvy) / dv2)) if dv2 > 1e-9 else 0.0
+                cx, cy = cx + ovx * tca, cy + ovy * tca
+            dx, dy = self.x - cx, self.y - cy
+            dc = math.hypot(dx, dy)
+            rho = dc - ro - self.clearance
+            if rho >= rho0 or dc < 1e-9:
+                continue
+            active = True
+            rho = max(rho, 0.02)
+            nx, ny = dx / dc, dy / dc
+            inv = 1.0 / rho - 1.0 / rho0
+            mag = c["k_rep"] * inv / (rho * rho)
+            if dist < rho0:                                  # GNRON
+                g = dist / rho0
+                mag *= g * g
+                pull = c["k_rep"] * inv * inv * dist / (rho0 * rho0)
+                if dist > 1e-9:
+                    fx += pull * ex / dist
+                    fy += pull * ey / dist
+            rx += mag * nx
+            ry += mag * ny
+            side += mag * (ex * (-dy) - ey * (-dx))          # cross(goal dir, to obstacle)
+        if c["vortex"] and active:
+            if self.sense == 0:
+                self.sense = 1 if side >= 0.0 else -1
+            s = self.sense
+            fx += rx - s * ry                                # radial + rotated (vortex)
+            fy += ry + s * rx
+        else:
+            if not active:
+                self.sense = 0
+            fx += rx
+            fy += ry
+        norm = math.hypot(fx, fy)
+        scale = c["max_speed"] / max(norm, 1.0)
+        return fx * scale, fy * scale
+
+    def step(self, obstacles, dt: float):
+        """Advance the reference by dt; returns (x, y, theta, v, w)."""
+        c = self.cfg
+        dist = math.hypot(self.gx - self.x, self.gy - self.y)
+        if self.arrived or dist <= 0.25 * c["goal_tolerance"]:
+            self.arrived = True
+            v_des = w_des = 0.0
+        else:
+            ux, uy = self.field(obstacles)
+            ct, st = math.cos(self.theta), math.sin(self.theta)
+            v_des = c["k_p"] * (ux * ct + uy * st)                       # eq. (11)
+            speed = math.hypot(ux, uy)
+            w_des = c["k_theta"] * wrap(math.atan2(uy, ux) - self.theta) if speed > 1e-6 else 0.0
+            v_des = min(c["max_speed"], max(0.0, v_des))
+            w_max = c["max_turn_rate"]
+            if self.reach > 0:        # keep every slot's speed within the followers' limit
+                w_max = min(w_max, max(0.05, (0.8 * self.follower_speed - self.v) / self.reach))
+            w_des = min(w_max, max(-w_max, w_des))
+        dv = c["max_accel"] * dt
+        dw = self.angular_accel * dt
+        self.v += min(dv, max(-dv, v_des - self.v))
+        self.w += min(dw, max(-dw, w_des - self.w))
+        self.stalled_time = self.stalled_time + dt if (self.v < 0.01 and not self.arrived) else 0.0
+        th_mid = self.theta + 0.5 * self.w * dt
+        self.x += self.v * math.cos(th_mid) * dt
+        self.y += self.v * math.sin(th_mid) * dt
+        self.theta = wrap(self.theta + self.w * dt)
+        return self.x, self.y, self.theta, self.v, self.w

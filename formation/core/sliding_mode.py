@@ -1,0 +1,67 @@
+"""Sliding-mode torque controller with a PI sliding surface (paper eq. 38-44, 48, 55).
+
+    e_c = v_c - v                               (38)
+    S   = e_c + beta * integral(e_c)            (40)
+    tau = E^-1 [v_c' + beta e_c + k sat(S, eps)]   (55)   (sgn(S) instead of sat: eq. 44)
+
+E^-1 is the nominal one (eq. 48).  Anti-windup by conditional integration: on a tick
+where a wheel torque saturates, the integral of e_c is frozen.
+"""
+from __future__ import annotations
+
+from .dynamics import input_matrix_inverse
+from .params import RobotParams
+
+
+def sat(s: float, eps: float) -> float:
+    """sat(s, eps) of eq. (55): s/eps inside the boundary layer, sign(s) outside."""
+    if s >= eps:
+        return 1.0
+    if s <= -eps:
+        return -1.0
+    return s / eps
+
+
+def sgn(s: float, eps: float = 0.0) -> float:
+    return 1.0 if s > 0 else (-1.0 if s < 0 else 0.0)
+
+
+class SlidingModeController:
+    def __init__(self, params: RobotParams, beta: float, k_v: float, k_w: float,
+                 epsilon: float, switching: str = "sat", anti_windup: bool = True):
+        self.Einv = input_matrix_inverse(params).tolist()
+        self.tau_max = params.max_wheel_torque
+        self.beta, self.k_v, self.k_w, self.eps = beta, k_v, k_w, epsilon
+        self.switch = sat if switching == "sat" else sgn
+        self.anti_windup = anti_windup
+        self.reset()
+
+    def reset(self) -> None:
+        self.int_v = 0.0
+        self.int_w = 0.0
+        self.prev_vc: tuple[float, float] | None = None
+
+    def step(self, v_c: float, w_c: float, v: float, w: float, dt: float):
+        """One control tick: returns (tau_right, tau_left, s1, s2)."""
+        if self.prev_vc is None or dt <= 0.0:
+            dv_c = dw_c = 0.0                       # v_c' by backward difference (eq. 42)
+        else:
+            dv_c = (v_c - self.prev_vc[0]) / dt
+            dw_c = (w_c - self.prev_vc[1]) / dt
+        self.prev_vc = (v_c, w_c)
+        e1, e2 = v_c - v, w_c - w                   # (38)
+        iv, iw = self.int_v + e1 * dt, self.int_w + e2 * dt
+        b = self.beta
+        s1, s2 = e1 + b * iv, e2 + b * iw           # (40)
+        a1 = dv_c + b * e1 + self.k_v * self.switch(s1, self.eps)
+        a2 = dw_c + b * e2 + self.k_w * self.switch(s2, self.eps)
+        (m11, m12), (m21, m22) = self.Einv
+        tau_r = m11 * a1 + m12 * a2                 # (55)
+        tau_l = m21 * a1 + m22 * a2
+        lim = self.tau_max
+        saturated = abs(tau_r) > lim or abs(tau_l) > lim
+        if not (saturated and self.anti_windup):
+            self.int_v, self.int_w = iv, iw
+        tau_r = min(lim, max(-lim, tau_r))
+        tau_l = min(lim, max(-lim, tau_l))
+        return tau_r, tau_l, s1, s2

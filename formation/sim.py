@@ -1,0 +1,89 @@
+"""Lock-step simulator: every robot's Agent and the Plant in one process, deterministic.
+
+Per control tick k (t = k / rate_hz): each agent reads the true state of itself (and of its
+leader and neighbours), computes wheel torques; then the plant integrates all robots over
+the tick.  Followers are stepped after their leaders (chain order) with the leader's state
+at the same instant.  The run ends at ``duration`` or once every robot has been at rest at
+its goal or slot for ``SETTLE`` seconds.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .core.agent import Agent, State
+from .core.dynamics import Plant
+from .core.world import Obstacles
+from .report import FLOAT_COLUMNS, rows_from_grid
+
+SETTLE = 1.0    # s every robot must stay done before the run ends early
+
+
+@dataclass
+class Result:
+    cols: dict[str, np.ndarray]
+    wall_time: float
+    sim_time: float
+    ticks: int
+
+
+def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
+    rate = scn.control["rate_hz"]
+    dt = 1.0 / rate
+    duration = scn.duration if max_time is None else min(max_time, scn.duration)
+    n_ticks = int(round(duration * rate)) + 1
+    ids = [r.id for r in scn.robots]
+    index = {rid: i for i, rid in enumerate(ids)}
+    order = [(index[r.id], r, index.get(r.leader)) for r in scn.chain_order()]
+    agents = {r.id: Agent.from_scenario(scn, r.id) for r in scn.robots}
+    plant = Plant.from_scenario(scn)
+    world = Obstacles.from_scenario(scn)
+    n = len(ids)
+    rec = {c: np.zeros((n_ticks, n)) for c in FLOAT_COLUMNS}
+    tau = np.zeros((n, 2))
+    others = [np.array([j for j in range(n) if j != i], dtype=int) for i in range(n)]
+    settled_since: float | None = None
+    t0 = time.perf_counter()
+    last_print = t0
+    k = 0
+    for k in range(n_ticks):
+        t = k * dt
+        obstacles = world.at(t)
+        s = plant.state
+        xy = s[:, :2].copy()
+        states = [State(*row) for row in s.tolist()]
+        all_done = True
+        for i, spec, li in order:
+            cmd = agents[spec.id].step(t, states[i], states[li] if li is not None else None,
+                                       obstacles, xy[others[i]])
+            tau[i, 0], tau[i, 1] = cmd.tau_right, cmd.tau_left
+            ref = cmd.ref
+            rec["x_ref"][k, i], rec["y_ref"][k, i], rec["theta_ref"][k, i] = ref.x, ref.y, ref.theta
+            rec["s1"][k, i], rec["s2"][k, i] = cmd.s1, cmd.s2
+            all_done &= cmd.done
+        rec["x"][k], rec["y"][k], rec["theta"][k] = s[:, 0], s[:, 1], s[:, 2]
+        rec["v"][k], rec["w"][k] = s[:, 3], s[:, 4]
+        rec["tau_right"][k], rec["tau_left"][k] = tau[:, 0], tau[:, 1]
+        if all_done:
+            settled_since = t if settled_since is None else settled_since
+            if t - settled_since >= SETTLE:
+                break
+        else:
+            settled_since = None
+        plant.step(tau, dt, t)
+        if progress and (k & 255) == 0:
+            now = time.perf_counter()
+            if now - last_print > 0.5:
+                last_print = now
+                print(f"\r  simulated {t:6.1f} / {duration:.0f} s", end="", file=sys.stderr,
+                      flush=True)
+    wall = time.perf_counter() - t0
+    if progress:
+        print("\r" + " " * 40 + "\r", end="", file=sys.stderr, flush=True)
+    ticks = k + 1
+    times = np.arange(ticks) * dt
+    cols = rows_from_grid(times, ids, {c: a[:ticks] for c, a in rec.items()})
+    return Result(cols=cols, wall_time=wall, sim_time=float(times[-1]), ticks=ticks)
