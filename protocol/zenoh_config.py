@@ -1,0 +1,344 @@
+"""Every Zenoh session of the project is configured here.
+
+Network rule: multicast scouting is always OFF, endpoints are explicit, and by default every
+endpoint must be on 127.0.0.1 (``allow_remote=True`` lifts the address check for real
+deployments; multicast stays off regardless).
+
+Exact zenoh 1.x (verified with eclipse-zenoh 1.10.2) configuration keys written here:
+
+    mode                                   "peer" | "client" | "router"
+    listen/endpoints, connect/endpoints    ["tcp/127.0.0.1:7447", ...]
+    scouting/multicast/enabled             false
+    scouting/multicast/listen              false
+    scouting/gossip/enabled                true for peers (locators gossiped are the
+                                           explicit 127.0.0.1 ones), false if gossip=False
+    scouting/gossip/multihop               false
+    adminspace/enabled                     only when asked (listening_locators needs it)
+    transport/link/protocols               ["tls"] when TLS is configured
+    transport/link/tls/root_ca_certificate, listen_certificate, listen_private_key,
+        connect_certificate, connect_private_key, enable_mtls, verify_name_on_connect
+    access_control/{enabled, default_permission, rules, subjects, policies}
+
+Liveliness helpers (``declare_alive``, ``AliveWatcher``) live here too: followers watch
+their leader's token and the launcher waits for readiness through them.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import zenoh
+
+LOOPBACK = "127.0.0.1"
+DEFAULT_ROUTER_PORT = 7447
+DEFAULT_ROUTER_LISTEN = (f"tcp/{LOOPBACK}:{DEFAULT_ROUTER_PORT}",)
+DEFAULT_PEER_LISTEN = (f"tcp/{LOOPBACK}:0",)
+_PROTOCOLS = ("tcp", "tls", "udp", "quic")
+
+
+# --- endpoints ----------------------------------------------------------------------------
+
+def endpoint_host(endpoint: str) -> tuple[str, str, int]:
+    """("tcp", "127.0.0.1", 7447) from "tcp/127.0.0.1:7447[?params][#config]"."""
+    if not isinstance(endpoint, str) or "/" not in endpoint:
+        raise ValueError(f"invalid zenoh endpoint {endpoint!r} (expected <proto>/<host>:<port>)")
+    proto, addr = endpoint.split("/", 1)
+    addr = addr.split("?", 1)[0].split("#", 1)[0]
+    host, sep, port = addr.rpartition(":")
+    if proto not in _PROTOCOLS or not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"invalid zenoh endpoint {endpoint!r} (expected <proto>/<host>:<port>, "
+                         f"proto in {_PROTOCOLS})")
+    return proto, host.strip("[]"), int(port)
+
+
+def check_endpoints(endpoints: Iterable[str], *, allow_remote: bool = False) -> list[str]:
+    eps = list(endpoints)
+    for ep in eps:
+        _, host, _ = endpoint_host(ep)
+        if not allow_remote and host != LOOPBACK:
+            raise ValueError(f"endpoint {ep!r} is not on {LOOPBACK} (pass allow_remote=True for "
+                             "a real deployment)")
+    return eps
+
+
+def tcp_endpoint(port: int, host: str = LOOPBACK, proto: str = "tcp") -> str:
+    return f"{proto}/{host}:{int(port)}"
+
+
+def free_tcp_port(host: str = LOOPBACK) -> int:
+    """A port that was free on ``host`` a moment ago (bind port 0, read it, close)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+# --- TLS / access control -----------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """PEM files of one node. ``mtls=True``: the node presents ``cert`` both when it listens
+    and when it connects, and requires the other side's certificate signed by ``ca``."""
+
+    ca: str | Path
+    cert: str | Path | None = None
+    key: str | Path | None = None
+    mtls: bool = True
+    verify_name: bool = True   # check the server certificate's SAN against the endpoint host
+
+    def to_json(self) -> dict:
+        d: dict[str, Any] = {"root_ca_certificate": str(self.ca),
+                             "enable_mtls": bool(self.mtls),
+                             "verify_name_on_connect": bool(self.verify_name)}
+        if (self.cert is None) != (self.key is None):
+            raise ValueError("TlsFiles: cert and key go together")
+        if self.cert is not None:
+            d.update(listen_certificate=str(self.cert), listen_private_key=str(self.key),
+                     connect_certificate=str(self.cert), connect_private_key=str(self.key))
+        return d
+
+
+def _set(doc: dict, path: str, value: Any) -> None:
+    node = doc
+    parts = path.split("/")
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+    node[parts[-1]] = value
+
+
+def config_dict(*, mode: str = "peer", listen: Sequence[str] | None = None,
+                connect: Sequence[str] = (), tls: TlsFiles | None = None,
+                gossip: bool = True, adminspace: bool = False,
+                access_control: Mapping[str, Any] | None = None,
+                allow_remote: bool = False) -> dict:
+    """The JSON document behind ``session_config`` (inspectable, serialisable)."""
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"invalid zenoh mode {mode!r}")
+    if listen is None:
+        if mode == "peer":
+            listen = [ep.replace("tcp/", "tls/", 1) if tls else ep for ep in DEFAULT_PEER_LISTEN]
+        elif mode == "router":
+            listen = [ep.replace("tcp/", "tls/", 1) if tls else ep for ep in DEFAULT_ROUTER_LISTEN]
+        else:
+            listen = []
+    listen = check_endpoints(listen, allow_remote=allow_remote)
+    connect = check_endpoints(connect, allow_remote=allow_remote)
+    if mode == "client" and listen:
+        raise ValueError("a client does not listen")
+    if mode == "client" and not connect:
+        raise ValueError("a client needs at least one router endpoint to connect to")
+    if tls is not None:
+        for ep in [*listen, *connect]:
+            if endpoint_host(ep)[0] != "tls":
+                raise ValueError(f"TLS profile but endpoint {ep!r} is not tls/")
+    d: dict[str, Any] = {"mode": mode}
+    _set(d, "listen/endpoints", list(listen))
+    _set(d, "connect/endpoints", list(connect))
+    _set(d, "scouting/multicast/enabled", False)
+    _set(d, "scouting/multicast/listen", False)
+    _set(d, "scouting/gossip/enabled", bool(gossip))
+    _set(d, "scouting/gossip/multihop", False)
+    _set(d, "adminspace/enabled", bool(adminspace))
+    if tls is not None:
+        _set(d, "transport/link/protocols", ["tls"])
+        _set(d, "transport/link/tls", tls.to_json())
+    if access_control is not None:
+        d["access_control"] = dict(access_control)
+    return d
+
+
+def session_config(*, mode: str = "peer", listen: Sequence[str] | None = None,
+                   connect: Sequence[str] = (), tls: TlsFiles | None = None,
+                   gossip: bool = True, adminspace: bool = False,
+                   access_control: Mapping[str, Any] | None = None,
+                   allow_remote: bool = False,
+                   extra: Mapping[str, Any] | None = None) -> zenoh.Config:
+    """The one builder of every session's ``zenoh.Config``.
+
+    Defaults: peer mode, listening on tcp/127.0.0.1:<ephemeral>, connecting to ``connect``,
+    multicast scouting off. ``extra`` maps further config paths (e.g.
+    ``"transport/link/tx/lease"``) to JSON values, applied with ``insert_json5``; it cannot
+    re-enable multicast scouting.
+    """
+    d = config_dict(mode=mode, listen=listen, connect=connect, tls=tls, gossip=gossip,
+                    adminspace=adminspace, access_control=access_control,
+                    allow_remote=allow_remote)
+    cfg = zenoh.Config.from_json5(json.dumps(d))
+    for path, value in (extra or {}).items():
+        if path.strip("/").startswith("scouting/multicast"):
+            raise ValueError("multicast scouting stays disabled")
+        if path.strip("/") in ("listen/endpoints", "connect/endpoints"):
+            check_endpoints(value, allow_remote=allow_remote)
+        cfg.insert_json5(path, json.dumps(value))
+    return cfg
+
+
+def peer_config(connect: Sequence[str] = (), listen: Sequence[str] | None = None, **kw) -> zenoh.Config:
+    return session_config(mode="peer", listen=listen, connect=connect, **kw)
+
+
+def client_config(routers: Sequence[str] = DEFAULT_ROUTER_LISTEN, **kw) -> zenoh.Config:
+    """Client mode: no listener, all traffic through the given router(s)."""
+    return session_config(mode="client", listen=[], connect=routers, **kw)
+
+
+def router_config(listen: Sequence[str] = DEFAULT_ROUTER_LISTEN, connect: Sequence[str] = (),
+                  **kw) -> zenoh.Config:
+    kw.setdefault("adminspace", True)
+    return session_config(mode="router", listen=listen, connect=connect, **kw)
+
+
+def open_session(config: zenoh.Config | None = None, **kw) -> zenoh.Session:
+    """``zenoh.open(config or session_config(**kw))``."""
+    return zenoh.open(config if config is not None else session_config(**kw))
+
+
+def listening_locators(session: zenoh.Session, timeout: float = 2.0) -> list[str]:
+    """Locators the session actually listens on (resolves tcp/127.0.0.1:0). Needs a config
+    built with ``adminspace=True`` (routers have it by default)."""
+    zid = str(session.zid())
+    for reply in session.get(f"@/{zid}/*", timeout=timeout):
+        ok = reply.ok
+        if ok is None:
+            continue
+        try:
+            info = json.loads(ok.payload.to_bytes())
+        except ValueError:
+            continue
+        if isinstance(info, dict) and "locators" in info:
+            return [str(x) for x in info["locators"]]
+    raise RuntimeError("no locators in the admin space (was the session opened with adminspace=True?)")
+
+
+def run_router(listen: Sequence[str] = DEFAULT_ROUTER_LISTEN, *, connect: Sequence[str] = (),
+               stop: threading.Event | None = None,
+               ready: Callable[[zenoh.Session], None] | None = None,
+               config: zenoh.Config | None = None, **kw) -> None:
+    """Run a Zenoh router (a session in router mode) until ``stop`` is set.
+
+    ``ready(session)`` is called once the router is open (e.g. to report
+    ``listening_locators(session)``). Without ``stop`` it runs until KeyboardInterrupt.
+    """
+    cfg = config if config is not None else router_config(listen=listen, connect=connect, **kw)
+    stop = stop if stop is not None else threading.Event()
+    session = zenoh.open(cfg)
+    try:
+        if ready is not None:
+            ready(session)
+        try:
+            stop.wait()
+        except KeyboardInterrupt:
+            pass
+    finally:
+        session.close()
+
+
+# --- liveliness ---------------------------------------------------------------------------
+
+def declare_alive(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
+    """Declare this process's liveliness token. Keep a reference to the returned token:
+    dropping it undeclares it (zenoh-python 1.x); it also goes away with
+    ``token.undeclare()``, session close or process death."""
+    return session.liveliness().declare_token(key)
+
+
+def watch_alive(session: zenoh.Session, key_expr: str, on_change: Callable[[str, bool], None],
+                *, history: bool = True) -> zenoh.Subscriber:
+    """Call ``on_change(key, alive)`` for each token appearing (True) / disappearing (False)
+    on ``key_expr``; with ``history`` the tokens already alive are reported first."""
+    def _cb(sample: zenoh.Sample) -> None:
+        on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+    return session.liveliness().declare_subscriber(key_expr, _cb, history=history)
+
+
+class AliveWatcher:
+    """The set of live tokens under ``key_expr``, with blocking waits (bounded timeouts)."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str, *, history: bool = True,
+                 on_change: Callable[[str, bool], None] | None = None):
+        self._cond = threading.Condition()
+        self._alive: set[str] = set()
+        self._events: list[tuple[str, bool]] = []
+        self._user = on_change
+        self._sub = watch_alive(session, key_expr, self._on_change, history=history)
+
+    def _on_change(self, key: str, alive: bool) -> None:
+        with self._cond:
+            (self._alive.add if alive else self._alive.discard)(key)
+            self._events.append((key, alive))
+            self._cond.notify_all()
+        if self._user is not None:
+            self._user(key, alive)
+
+    @property
+    def alive(self) -> frozenset[str]:
+        with self._cond:
+            return frozenset(self._alive)
+
+    @property
+    def events(self) -> list[tuple[str, bool]]:
+        with self._cond:
+            return list(self._events)
+
+    def is_alive(self, key: str) -> bool:
+        with self._cond:
+            return key in self._alive
+
+    def wait(self, key: str, alive: bool = True, timeout: float = 5.0) -> bool:
+        """Wait until ``key`` is (``alive=True``) or is not (``False``) alive."""
+        with self._cond:
+            return self._cond.wait_for(lambda: (key in self._alive) == alive, timeout)
+
+    def wait_all(self, keys: Iterable[str], timeout: float = 5.0) -> bool:
+        ks = set(keys)
+        with self._cond:
+            return self._cond.wait_for(lambda: ks <= self._alive, timeout)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+    def __enter__(self) -> "AliveWatcher":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# --- `python -m protocol.zenoh_config router ...` ----------------------------------------
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Stand-alone router: prints ``READY <locator> ...`` on stdout once listening."""
+    import argparse
+    import signal
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m protocol.zenoh_config")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("router", help="run a Zenoh router until SIGTERM/SIGINT")
+    r.add_argument("--listen", action="append", help="endpoint (repeatable); default "
+                   + DEFAULT_ROUTER_LISTEN[0])
+    r.add_argument("--config", help="JSON5 file with a complete router config "
+                   "(e.g. written from config_dict / secure_router_dict)")
+    a = ap.parse_args(argv)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    cfg = zenoh.Config.from_file(a.config) if a.config else None
+
+    def ready(session: zenoh.Session) -> None:
+        try:
+            locs = listening_locators(session)
+        except RuntimeError:
+            locs = []
+        print("READY", *locs, flush=True)
+        sys.stdout.flush()
+
+    run_router(a.listen or DEFAULT_ROUTER_LISTEN, stop=stop, ready=ready, config=cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
