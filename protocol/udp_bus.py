@@ -1,0 +1,224 @@
+"""Loopback-only CAN emulation over UDP multicast, for kernels without SocketCAN.
+
+``LoopbackUdpBus`` is a python-can bus (``can.BusABC``) that carries CAN frames between the
+processes of one host with CAN semantics:
+
+* every node on a channel sees every frame of that channel; arbitration id, extended flag,
+  remote/error flags and DLC are preserved;
+* a node does not receive its own frames unless ``receive_own_messages=True``;
+* a malformed datagram is counted (``bus.stats["malformed"]``) and skipped, it never raises
+  out of ``recv``; a sequence number per sender lets the receiver count lost frames
+  (``bus.stats["lost"]``) - UDP could drop under overload, see ``benchmarks/protocol_bench.py``
+  for where that starts (far above this stack's rates).
+
+Loopback only
+-------------
+Each channel name maps deterministically (CRC-32 of the name) to a group in the
+administratively scoped block 239.255.0.0/16 and a port in 15000..29999 (:func:`channel_address`).
+The socket is pinned to the loopback interface: ``IP_ADD_MEMBERSHIP`` and ``IP_MULTICAST_IF``
+name interface ``lo`` (ifindex) and address 127.0.0.1, ``IP_MULTICAST_TTL`` is 0 (Linux then
+delivers the datagram to local listeners only and never transmits it on any link) and
+``IP_MULTICAST_LOOP`` is 1.  Multicast works on ``lo`` in our containers even though ``lo``
+has no MULTICAST flag, because the interface is named explicitly; no host interface flags are
+touched.  For a run across network namespaces (e.g. over a veth pair that a test created) pass
+``ifname="veth0", local_address="10.x.y.z", ttl=1``; the defaults never leave the host.
+
+Use from the command line (the package registers the ``can.interface`` entry point
+``formation_udp``; install the project with ``pip install -e .`` first)::
+
+    python -m can.logger -i formation_udp -c robot1          # watch robot 1's bus
+    python -m can.logger -i formation_udp -c formation       # the shared bus
+    python -m can.player -i formation_udp -c robot1 log.asc
+
+or from Python: ``can.Bus(interface="formation_udp", channel="robot1")`` /
+``protocol.bus.open_bus("formation_udp", "robot1")``.
+
+Datagram layout (little-endian): magic ``b"FCAN"``, version u8 (1), flags u8 (bit0 extended id,
+bit1 remote, bit2 error frame, bit3 FD, bit4 BRS, bit5 ESI), dlc u8, data length u8,
+channel hash u32, sender id u64, sequence u32, arbitration id u32, then the data bytes.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import select
+import socket
+import struct
+import time
+import zlib
+
+import can
+
+MAGIC = b"FCAN"
+VERSION = 1
+_HEADER = struct.Struct("<4sBBBBIQII")
+HEADER_SIZE = _HEADER.size
+_F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = 1, 2, 4, 8, 16, 32
+_FD_LENGTHS = {0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64}
+_instance = itertools.count(1)
+DEFAULT_RCVBUF = 4 << 20
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+
+
+def channel_address(channel: str) -> tuple[str, int]:
+    """Deterministic (multicast group, UDP port) of a channel name."""
+    h = zlib.crc32(channel.encode("utf-8"))
+    group = f"239.255.{(h >> 8) & 0xFF}.{h & 0xFF}"
+    port = 15000 + (h >> 16) % 15000
+    return group, port
+
+
+def channel_hash(channel: str) -> int:
+    return zlib.crc32(channel.encode("utf-8"))
+
+
+def pack_datagram(msg: can.Message, chan_hash: int, sender: int, seq: int) -> bytes:
+    flags = ((_F_EXT if msg.is_extended_id else 0) | (_F_RTR if msg.is_remote_frame else 0)
+             | (_F_ERR if msg.is_error_frame else 0) | (_F_FD if msg.is_fd else 0)
+             | (_F_BRS if msg.bitrate_switch else 0) | (_F_ESI if msg.error_state_indicator else 0))
+    data = b"" if msg.is_remote_frame else bytes(msg.data)
+    return _HEADER.pack(MAGIC, VERSION, flags, msg.dlc, len(data), chan_hash & 0xFFFFFFFF,
+                        sender, seq & 0xFFFFFFFF, msg.arbitration_id) + data
+
+
+def unpack_datagram(buf: bytes):
+    """-> (chan_hash, sender, seq, can.Message); raises ValueError on a malformed datagram."""
+    if len(buf) < HEADER_SIZE:
+        raise ValueError("short datagram")
+    magic, ver, flags, dlc, n, chan, sender, seq, arb = _HEADER.unpack_from(buf)
+    if magic != MAGIC or ver != VERSION:
+        raise ValueError("bad magic/version")
+    if len(buf) != HEADER_SIZE + n:
+        raise ValueError("length mismatch")
+    if flags & ~0x3F:
+        raise ValueError("unknown flags")
+    ext, rtr, fd = bool(flags & _F_EXT), bool(flags & _F_RTR), bool(flags & _F_FD)
+    if arb > (0x1FFFFFFF if ext else 0x7FF):
+        raise ValueError("arbitration id out of range")
+    if fd:
+        if rtr or n not in _FD_LENGTHS or dlc != n:
+            raise ValueError("bad FD frame")
+    elif rtr:
+        if n != 0 or dlc > 8:
+            raise ValueError("bad remote frame")
+    elif n > 8 or dlc != n:
+        raise ValueError("bad DLC")
+    msg = can.Message(arbitration_id=arb, is_extended_id=ext, is_remote_frame=rtr,
+                      is_error_frame=bool(flags & _F_ERR), is_fd=fd,
+                      bitrate_switch=bool(flags & _F_BRS), error_state_indicator=bool(flags & _F_ESI),
+                      dlc=dlc, data=buf[HEADER_SIZE:], check=False)
+    return chan, sender, seq, msg
+
+
+class LoopbackUdpBus(can.BusABC):
+    """CAN bus emulated by UDP multicast pinned to the loopback interface (see module doc)."""
+
+    def __init__(self, channel: str = "formation", can_filters=None, *,
+                 receive_own_messages: bool = False, ifname: str = "lo",
+                 local_address: str = "127.0.0.1", ttl: int = 0,
+                 rcvbuf: int = DEFAULT_RCVBUF, **kwargs):
+        if not isinstance(channel, str) or not channel:
+            raise ValueError("LoopbackUdpBus needs a channel name")
+        if not 0 <= int(ttl) <= 255:
+            raise ValueError("ttl must be 0..255")
+        self.channel = channel
+        self.channel_info = f"formation_udp loopback channel {channel!r}"
+        self.group, self.port = channel_address(channel)
+        self.ifname, self.local_address, self.ttl = ifname, local_address, int(ttl)
+        self.receive_own_messages = bool(receive_own_messages)
+        self._chan = channel_hash(channel)
+        self._sender = (os.getpid() << 24 | next(_instance)) & 0xFFFFFFFFFFFFFFFF
+        self._seq = 0
+        self._peers: dict[int, int] = {}
+        self.stats = {"sent": 0, "received": 0, "malformed": 0, "foreign": 0, "lost": 0, "own": 0}
+
+        ifindex = socket.if_nametoindex(ifname)
+        addr = socket.inet_aton(local_address)
+        mreqn = socket.inet_aton(self.group) + addr + struct.pack("@i", ifindex)
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+        try:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, rcvbuf)
+            except OSError:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+            s.bind((self.group, self.port))           # only this group's datagrams
+            s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreqn)
+            # struct ip_mreqn {multiaddr (ignored), address, ifindex}: pins outgoing multicast
+            s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF,
+                         bytes(4) + addr + struct.pack("@i", ifindex))
+            s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, self.ttl)
+            s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+            s.setblocking(False)
+        except BaseException:
+            s.close()
+            raise
+        self._sock = s
+        super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+
+    # python-can -------------------------------------------------------------------------------
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        dgram = pack_datagram(msg, self._chan, self._sender, self._seq)
+        try:
+            self._sock.sendto(dgram, (self.group, self.port))
+        except BlockingIOError:
+            # kernel send buffer full: wait for room like a CAN controller with a full mailbox
+            if not select.select([], [self._sock], [], timeout)[1]:
+                raise can.CanOperationError("formation_udp: send timed out") from None
+            self._sock.sendto(dgram, (self.group, self.port))
+        self.stats["sent"] += 1
+
+    def _recv_internal(self, timeout: float | None):
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                buf = self._sock.recv(65535)
+            except BlockingIOError:
+                wait = None
+                if deadline is not None:
+                    wait = deadline - time.monotonic()
+                    if wait <= 0:
+                        return None, False
+                if not select.select([self._sock], [], [], wait)[0]:
+                    return None, False
+                continue
+            try:
+                chan, sender, seq, msg = unpack_datagram(buf)
+            except (ValueError, struct.error):
+                self.stats["malformed"] += 1
+                continue
+            if chan != self._chan:
+                self.stats["foreign"] += 1
+                continue
+            if sender == self._sender:
+                if not self.receive_own_messages:
+                    continue
+                self.stats["own"] += 1
+                msg.is_rx = False
+            else:
+                last = self._peers.get(sender)
+                if last is not None:
+                    gap = (seq - last - 1) & 0xFFFFFFFF
+                    if gap < 0x80000000:
+                        self.stats["lost"] += gap
+                self._peers[sender] = seq
+                self.stats["received"] += 1
+            msg.timestamp = time.time()
+            msg.channel = self.channel
+            return msg, False
+
+    def shutdown(self) -> None:
+        if not self._is_shutdown:
+            try:
+                self._sock.close()
+            finally:
+                super().shutdown()
+
+    @staticmethod
+    def _detect_available_configs():
+        return [{"interface": "formation_udp", "channel": "formation"}]
