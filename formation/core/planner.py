@@ -23,7 +23,8 @@ import math
 from .kanayama import wrap
 
 HORIZON = 3.0            # s, look-ahead for moving obstacles
-ANGULAR_ACCEL = 3.0      # rad/s^2, reference angular-acceleration limit
+ANGULAR_ACCEL = 2.0      # rad/s^2, reference angular-acceleration limit
+SLOT_SPEED_SHARE = 0.6   # share of the followers' top speed a turning leader may ask of a slot
 
 
 class LeaderPlanner:
@@ -122,7 +123,7 @@ class LeaderPlanner:
             v_des = min(c["max_speed"], max(0.0, v_des))
             w_max = c["max_turn_rate"]
             if self.reach > 0:        # keep every slot's speed within the followers' limit
-                w_max = min(w_max, max(0.05, (0.8 * self.follower_speed - self.v) / self.reach))
+                w_max = min(w_max, max(0.05, (SLOT_SPEED_SHARE * self.follower_speed - self.v) / self.reach))
             w_des = min(w_max, max(-w_max, w_des))
         dv = c["max_accel"] * dt
         dw = self.angular_accel * dt

@@ -10,7 +10,7 @@ copying theta_j = theta_i, the follower advances its own reference unicycle towa
 slot: desired velocity u = slot velocity + k_slot (slot - reference), passed through a
 safety filter (Assumption 2: keep clear of obstacles, moving ones too, and of the other
 robots), then steered like eq. (11).  The reference never reverses: if the slot lies
-behind, it waits for the slot to come.  Heading and (v, w) are therefore those of a
+just behind, it waits for the slot to come; farther behind, it turns toward it.  Heading and (v, w) are therefore those of a
 unicycle, and when an obstacle is no longer near the k_slot term brings it back.
 
 Safety filter (a first-order control-barrier condition per obstacle/robot): with h the
@@ -27,9 +27,10 @@ import numpy as np
 from .kanayama import wrap
 
 GAMMA = 1.5             # 1/s, barrier rate
-ANGULAR_ACCEL = 8.0     # rad/s^2
+ANGULAR_ACCEL = 2.0     # rad/s^2 (the robot itself manages ~4 at full torque)
 K_THETA = 4.0           # heading gain of the follower's steering (eq. 11)
 SENSE_RANGE = 1.5       # m beyond the margin where the filter starts to look
+WAIT_RADIUS = 0.3       # m: a slot this close behind is waited for, not turned to
 
 
 def slot_point(xl, yl, thl, separation, bearing, d=0.0):
@@ -53,9 +54,25 @@ class FollowerPlanner:
         self.l, self.psi, self.d = separation, bearing, castor_offset
         self.cfg = cfg
         self.body = body_radius
-        self.prev_heading: float | None = None
-        self.w_ff = 0.0
         self.filtered = False        # the safety filter changed u on the last tick
+
+    def slot_turn_rate(self, leader) -> float:
+        """Rotation rate of the slot's velocity vector (feed-forward for the heading).
+
+        From eq. (22) differentiated twice along the leader's motion, leader
+        accelerations neglected: p'' = v w h_perp - w^2 r_slot.
+        """
+        vx, vy = slot_velocity(leader.theta, leader.v, leader.w, self.l, self.psi, self.d)
+        sp2 = vx * vx + vy * vy
+        if sp2 < 0.0025:
+            return 0.0
+        th, v, w = leader.theta, leader.v, leader.w
+        a = self.psi + th
+        rx = -self.d * math.cos(th) + self.l * math.cos(a)
+        ry = -self.d * math.sin(th) + self.l * math.sin(a)
+        ax = -v * w * math.sin(th) - w * w * rx
+        ay = v * w * math.cos(th) - w * w * ry
+        return (vx * ay - vy * ax) / sp2
 
     def slot(self, leader) -> tuple[float, float]:
         return slot_point(leader.x, leader.y, leader.theta, self.l, self.psi, self.d)
@@ -106,19 +123,20 @@ class FollowerPlanner:
         ct, st = math.cos(self.theta), math.sin(self.theta)
         if speed > 1e-3:
             heading = math.atan2(uy, ux)
-            if self.prev_heading is not None and dt > 0:
-                rate = wrap(heading - self.prev_heading) / dt
-                self.w_ff += 0.3 * (max(-3.0, min(3.0, rate)) - self.w_ff)
-            self.prev_heading = heading
             err = wrap(heading - self.theta)
+            # turn toward u no faster than the angular-acceleration limit can brake
+            turn = math.copysign(min(K_THETA * abs(err), math.sqrt(1.6 * ANGULAR_ACCEL * abs(err))),
+                                 err)
+            sx, sy = self.slot(leader)
             if math.cos(err) > 0.0:
                 v_des = ux * ct + uy * st                    # eq. (11), k_p = 1
-                w_des = self.w_ff + K_THETA * err
-            else:                                            # slot behind: wait for it
-                v_des = w_des = 0.0
+                w_des = self.slot_turn_rate(leader) + turn
+            elif math.hypot(sx - self.x, sy - self.y) < WAIT_RADIUS and not self.filtered:
+                v_des = w_des = 0.0                          # slot just behind: let it come
+            else:                                            # turn toward u, then drive
+                v_des = 0.0
+                w_des = turn
         else:
-            self.prev_heading = None
-            self.w_ff = 0.0
             v_des = w_des = 0.0
         v_des = min(c["max_speed"], max(0.0, v_des))
         w_des = min(c["max_turn_rate"], max(-c["max_turn_rate"], w_des))
