@@ -108,6 +108,8 @@ class _Style:
         extra = len(self.order) - len(self.named)
         title = f"(+{extra} robots not listed)" if extra > 0 else None
         kw.setdefault("fontsize", "small")
+        if len(handles) > 6 and "bbox_to_anchor" not in kw:   # many: outside, right of the axes
+            kw.update(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
         ax.legend(handles, labels, title=title, title_fontsize="small", **kw)
 
 
@@ -220,7 +222,9 @@ def _draw_footprints(ax: Any, scn: Scenario, grid: Grid, style: _Style, ticks: n
             label="footprint (actual pose, tick = heading)")
 
 
-def _plane_limits(ax: Any, scn: Scenario, grid: Grid, pad: float = 1.5) -> None:
+def _plane_extent(scn: Scenario, grid: Grid, pad: float = 1.5) -> tuple[float, float, float, float]:
+    """x0, x1, y0, y1 covering all paths (reference and actual), goals and static obstacles;
+    moving obstacles are clipped (they may travel far beyond the robots)."""
     xs = [grid["x"], grid["x_ref"]]
     ys = [grid["y"], grid["y_ref"]]
     ext_x = [np.nanmin(a) for a in xs] + [np.nanmax(a) for a in xs]
@@ -232,11 +236,30 @@ def _plane_limits(ax: Any, scn: Scenario, grid: Grid, pad: float = 1.5) -> None:
         if not o.moving:
             ext_x += [o.center[0] - o.radius, o.center[0] + o.radius]
             ext_y += [o.center[1] - o.radius, o.center[1] + o.radius]
-    ax.set_xlim(min(ext_x) - pad, max(ext_x) + pad)
-    ax.set_ylim(min(ext_y) - pad, max(ext_y) + pad)
+    return min(ext_x) - pad, max(ext_x) + pad, min(ext_y) - pad, max(ext_y) + pad
+
+
+def _new_plane(scn: Scenario, grid: Grid, legend_entries: int):
+    """A figure sized to the data aspect ratio (equal axes) with room for a legend below."""
+    x0, x1, y0, y1 = _plane_extent(scn, grid)
+    below = legend_entries > 7
+    legend_h = 0.25 * math.ceil(legend_entries / 2) + 0.7 if below else 0.0
+    h = 7.0 * (y1 - y0) / max(x1 - x0, 1e-9)
+    fig, (ax,) = _new(size=(8.0, float(np.clip(h + 1.2 + legend_h, 4.5, 11.0))))
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
     ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
+    return fig, ax
+
+
+def _plane_legend(ax: Any, style: "_Style") -> None:
+    n = len(ax.get_legend_handles_labels()[0])
+    if n > 7:
+        style.legend(ax, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)
+    else:
+        style.legend(ax, loc="upper left")
 
 
 def _draw_goals(ax: Any, scn: Scenario) -> None:
@@ -264,8 +287,13 @@ def _fig_orientation(scn, grid, style, metrics, path):
     return _save(fig, path)
 
 
+def _legend_entries(scn: Scenario, style: "_Style", fixed: int) -> int:
+    return len(style.named) + fixed + (1 if any(not o.moving for o in scn.obstacles) else 0) \
+        + (2 if any(o.moving for o in scn.obstacles) else 0)
+
+
 def _fig_paths(scn, grid, style, metrics, path):
-    fig, (ax,) = _new(size=(8.0, 7.5))
+    fig, ax = _new_plane(scn, grid, _legend_entries(scn, style, 2))
     _draw_static_obstacles(ax, scn)
     T = len(grid.t)
     ticks = np.unique(np.linspace(0, T - 1, N_SNAPSHOTS).round().astype(int))
@@ -279,11 +307,10 @@ def _fig_paths(scn, grid, style, metrics, path):
         ax.plot(grid["x_ref"][0, j], grid["y_ref"][0, j], "o", color=style.colour[rid], ms=4)
     _draw_footprints(ax, scn, grid, style, ticks)
     _draw_goals(ax, scn)
-    _plane_limits(ax, scn, grid)
     what = "Fig. 5 Desired trajectories with a moving obstacle" if any(
         o.moving for o in scn.obstacles) else "Fig. 4(b) Desired trajectories"
     ax.set_title(_title(scn, what) + f"\nfootprints every {_snap_dt(grid.t, ticks):.0f} s")
-    style.legend(ax, loc="upper left")
+    _plane_legend(ax, style)
     return _save(fig, path)
 
 
@@ -292,7 +319,7 @@ def _snap_dt(t: np.ndarray, ticks: np.ndarray) -> float:
 
 
 def _fig_tracking(scn, grid, style, metrics, path):
-    fig, (ax,) = _new(size=(8.0, 7.5))
+    fig, ax = _new_plane(scn, grid, _legend_entries(scn, style, 2))
     _draw_static_obstacles(ax, scn, alpha=0.5)
     _draw_moving_obstacles(ax, scn, grid.t[[0, -1]], (grid.t[0], grid.t[-1]), label_times=True)
     idx = _stride(len(grid.t))
@@ -302,16 +329,15 @@ def _fig_tracking(scn, grid, style, metrics, path):
         c = style.colour[rid]
         m = rm.get(str(rid), {})
         extra = ""
-        if m.get("rmse_x") is not None:
+        if m.get("rmse_x") is not None and len(style.order) <= 5:
             extra = f", RMSE x {m['rmse_x']:.3g} m, y {m['rmse_y']:.3g} m"
         ax.plot(grid["x_ref"][idx, j], grid["y_ref"][idx, j], color="k", lw=2.6, alpha=0.25,
                 zorder=3, label="reference (wide grey)" if rid == style.order[0] else None)
         ax.plot(grid["x"][idx, j], grid["y"][idx, j], color=c, lw=1.0, zorder=4,
                 label=style.lab(rid, " actual" + extra))
     _draw_goals(ax, scn)
-    _plane_limits(ax, scn, grid)
     ax.set_title(_title(scn, "Fig. 4(c) Trajectory tracking: reference vs actual"))
-    style.legend(ax, loc="upper left")
+    _plane_legend(ax, style)
     return _save(fig, path)
 
 
