@@ -222,3 +222,102 @@ class LoopbackUdpBus(can.BusABC):
     @staticmethod
     def _detect_available_configs():
         return [{"interface": "formation_udp", "channel": "formation"}]
+
+
+# --- command-line peers (tests, benchmark, debugging) ------------------------------------------
+STOP_ID = 0x7FF
+STOP_DATA = b"STOP"
+
+
+def stop_frame() -> can.Message:
+    """The frame that ends ``echo`` / ``sink`` peers."""
+    return can.Message(arbitration_id=STOP_ID, data=STOP_DATA, is_extended_id=False)
+
+
+def _is_stop(msg: can.Message) -> bool:
+    return msg.arbitration_id == STOP_ID and not msg.is_extended_id and bytes(msg.data) == STOP_DATA
+
+
+def _peer(mode: str, channel: str, offset: int, **kw) -> int:
+    import json
+    import sys
+    bus = LoopbackUdpBus(channel=channel, **kw)
+    try:
+        print(f"ready {os.getpid()}", flush=True)
+        n = 0
+        while True:
+            msg = bus.recv(timeout=30.0)
+            if msg is None:
+                print("timeout", file=sys.stderr, flush=True)
+                return 2
+            if _is_stop(msg):
+                break
+            n += 1
+            if mode == "echo":
+                mask = 0x1FFFFFFF if msg.is_extended_id else 0x7FF
+                bus.send(can.Message(arbitration_id=(msg.arbitration_id + offset) & mask,
+                                     is_extended_id=msg.is_extended_id, dlc=msg.dlc,
+                                     is_remote_frame=msg.is_remote_frame, data=msg.data))
+        print(json.dumps({"frames": n, **bus.stats}), flush=True)
+        return 0
+    finally:
+        bus.shutdown()
+
+
+def _interfaces() -> list[str]:
+    """Network interfaces of this process's network namespace (/proc/net/dev is per netns)."""
+    with open("/proc/net/dev") as f:
+        return sorted(line.split(":")[0].strip() for line in f.readlines()[2:])
+
+
+def _selftest(channel: str, frames: int) -> int:
+    """Exchange ``frames`` frames with an echo peer process; print a JSON report (used to run
+    the bus inside a private network namespace)."""
+    import json
+    import subprocess
+    import sys
+    bus = LoopbackUdpBus(channel=channel)
+    child = subprocess.Popen([sys.executable, "-m", "protocol.udp_bus", "echo", "--channel", channel],
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        ready = child.stdout.readline()
+        ok = ready.startswith("ready")
+        echoed = 0
+        for i in range(frames if ok else 0):
+            bus.send(can.Message(arbitration_id=0x100 + (i % 0x100), data=i.to_bytes(4, "little"),
+                                 is_extended_id=False))
+            reply = bus.recv(timeout=2.0)
+            if reply is not None and reply.arbitration_id == 0x101 + (i % 0x100) \
+                    and bytes(reply.data) == i.to_bytes(4, "little"):
+                echoed += 1
+        with open("/proc/net/igmp") as f:
+            igmp = f.read()
+        bus.send(stop_frame())
+        child.wait(timeout=10)
+        print(json.dumps({"ready": ok, "echoed": echoed, "frames": frames,
+                          "interfaces": _interfaces(), "igmp": igmp,
+                          "group": bus.group}), flush=True)
+        return 0 if echoed == frames else 1
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+        bus.shutdown()
+
+
+def main(argv=None) -> int:
+    import argparse
+    p = argparse.ArgumentParser(prog="python -m protocol.udp_bus",
+                                description="formation_udp peers: echo (id + offset), sink (count), selftest")
+    p.add_argument("mode", choices=["echo", "sink", "selftest"])
+    p.add_argument("--channel", default="formation")
+    p.add_argument("--offset", type=int, default=1)
+    p.add_argument("--frames", type=int, default=100)
+    a = p.parse_args(argv)
+    if a.mode == "selftest":
+        return _selftest(a.channel, a.frames)
+    return _peer(a.mode, a.channel, a.offset)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
