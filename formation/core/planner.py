@@ -7,7 +7,7 @@ reference like a unicycle; the result is the leader's reference (x, y, theta, v,
 * Khatib repulsion from each obstacle within the influence distance rho_0 of the
   (inflated) body surfaces, multiplied by the GNRON factor (rho_g / rho_0)^2 when the
   goal is nearer than rho_0, so the goal stays reachable beside an obstacle;
-* moving obstacles are repelled from their position at the time of closest approach
+* a moving obstacle repels from where it will be at the time of closest approach
   (within a 3 s horizon);
 * vortex (De Luca & Oriolo): the repulsive force rotated by 90 degrees, in one rotation
   sense that is chosen when the robot enters the influence of an obstacle cluster and
