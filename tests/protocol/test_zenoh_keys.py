@@ -31,7 +31,7 @@ def test_parse_round_trip(team, rid):
     assert keys.parse_key(keys.alive_plant_key(team)) == (team, "alive_plant", None)
 
 
-@given(teams, rids)
+@given(teams, st.integers(0, keys.MAX_ROBOT_ID - 1))
 def test_wildcards_intersect_exactly_their_keys(team, rid):
     ke = zenoh.KeyExpr
     assert ke(keys.all_poses_key(team)).includes(ke(keys.pose_key(team, rid)))
