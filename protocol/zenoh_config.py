@@ -324,6 +324,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     r.add_argument("--config", help="JSON5 file with a complete router config "
                    "(e.g. written from config_dict / secure_router_dict)")
     a = ap.parse_args(argv)
+    zenoh.try_init_log_from_env()   # RUST_LOG=... makes the router log (e.g. ACL decisions)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     cfg = zenoh.Config.from_file(a.config) if a.config else None
@@ -342,3 +343,96 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+# --- secure deployment profile (mTLS + access control on the router) -----------------------
+#
+# Every node presents a certificate signed by the deployment CA; its Common Name is its
+# identity: "robot-<id>", "plant", or an observer name (recorder, launcher). Robots, plant
+# and observers are *clients* of the router (no peer-to-peer links that would bypass the
+# router's ACL); the router listens on tls/ only and requires client certificates.
+
+PLANT_CN = "plant"
+DEFAULT_OBSERVERS = ("recorder", "launcher")
+
+# zenoh 1.x ACL message names (verified against 1.10.2)
+_READ_MESSAGES = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
+_DELIVER_MESSAGES = ["put", "delete", "declare_subscriber", "declare_liveliness_subscriber",
+                     "liveliness_token", "liveliness_query", "reply"]
+
+
+def robot_cn(robot_id: int) -> str:
+    """Certificate Common Name of a robot process."""
+    from protocol.keys import check_robot_id
+    return f"robot-{check_robot_id(robot_id)}"
+
+
+def acl_dict(team: str, robot_ids: Iterable[int], *, plant: bool = True,
+             observers: Sequence[str] = DEFAULT_OBSERVERS) -> dict:
+    """``access_control`` section for the router: default deny; every known identity may
+    subscribe/watch everything of the team and be delivered to; robot <id> may put/delete
+    only on ``formation/<team>/robot/<id>/**`` and hold only the token
+    ``formation/<team>/alive/robot/<id>``; the plant only ``world/**`` and ``alive/plant``;
+    observers only read. Unknown identities (and connections without a certificate, which
+    the TLS listener refuses anyway) get nothing."""
+    from protocol import keys as K
+    ids = sorted({K.check_robot_id(r) for r in robot_ids})
+    team_all = K.team_keys(team)
+    rules: list[dict] = [
+        {"id": "read", "permission": "allow", "flows": ["ingress"],
+         "messages": _READ_MESSAGES, "key_exprs": [team_all]},
+        {"id": "deliver", "permission": "allow", "flows": ["egress"],
+         "messages": _DELIVER_MESSAGES, "key_exprs": [team_all]},
+    ]
+    subjects: list[dict] = []
+    policies: list[dict] = []
+    everyone: list[str] = []
+    for rid in ids:
+        sid = robot_cn(rid)
+        subjects.append({"id": sid, "cert_common_names": [sid]})
+        rules.append({"id": f"{sid}-publish", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["put", "delete"], "key_exprs": [K.robot_keys_of(team, rid)]})
+        rules.append({"id": f"{sid}-alive", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["liveliness_token"],
+                      "key_exprs": [K.alive_robot_key(team, rid)]})
+        policies.append({"rules": [f"{sid}-publish", f"{sid}-alive"], "subjects": [sid]})
+        everyone.append(sid)
+    if plant:
+        subjects.append({"id": PLANT_CN, "cert_common_names": [PLANT_CN]})
+        rules.append({"id": "plant-publish", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["put", "delete"], "key_exprs": [f"{K.team_prefix(team)}/world/**"]})
+        rules.append({"id": "plant-alive", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["liveliness_token"], "key_exprs": [K.alive_plant_key(team)]})
+        policies.append({"rules": ["plant-publish", "plant-alive"], "subjects": [PLANT_CN]})
+        everyone.append(PLANT_CN)
+    for name in observers:
+        if name in everyone:
+            raise ValueError(f"observer name {name!r} collides with another identity")
+        subjects.append({"id": name, "cert_common_names": [name]})
+        everyone.append(name)
+    if everyone:
+        policies.append({"rules": ["read", "deliver"], "subjects": everyone})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def secure_router_dict(listen: Sequence[str], tls: TlsFiles, team: str, robot_ids: Iterable[int],
+                       **acl_kw) -> dict:
+    """Router of the secure profile: tls/ only, client certificates required, ACL on."""
+    if not tls.mtls or tls.cert is None:
+        raise ValueError("the secure router needs mTLS and its own certificate")
+    return config_dict(mode="router", listen=listen, tls=tls, gossip=False, adminspace=True,
+                       access_control=acl_dict(team, robot_ids, **acl_kw))
+
+
+def secure_router_config(listen: Sequence[str], tls: TlsFiles, team: str,
+                         robot_ids: Iterable[int], **acl_kw) -> zenoh.Config:
+    return zenoh.Config.from_json5(json.dumps(secure_router_dict(listen, tls, team, robot_ids,
+                                                                 **acl_kw)))
+
+
+def secure_client_config(routers: Sequence[str], tls: TlsFiles) -> zenoh.Config:
+    """A robot / plant / observer session of the secure profile (client of the router)."""
+    if not tls.mtls or tls.cert is None:
+        raise ValueError("a secure client needs mTLS and its own certificate")
+    return session_config(mode="client", listen=[], connect=routers, tls=tls, gossip=False)
