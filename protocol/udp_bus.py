@@ -8,8 +8,11 @@ processes of one host with CAN semantics:
 * a node does not receive its own frames unless ``receive_own_messages=True``;
 * a malformed datagram is counted (``bus.stats["malformed"]``) and skipped, it never raises
   out of ``recv``; a sequence number per sender lets the receiver count lost frames
-  (``bus.stats["lost"]``) - UDP could drop under overload, see ``benchmarks/protocol_bench.py``
-  for where that starts (far above this stack's rates).
+  (``bus.stats["lost"]``), so an overload is never silent.  Measured with
+  ``python -m benchmarks.protocol_bench`` on the 2-core dev machine: no loss up to ~90 000
+  frames/s from one sender process to one receiver process, loss starts above ~110 000 frames/s
+  (the Python receive loop is the limit; 4 MiB receive buffer); one robot at 100 Hz sends 530
+  frames/s.  Round trip between two processes: p50 ~40 us.
 
 Loopback only
 -------------

@@ -174,3 +174,25 @@ def test_open_bus_auto_from_robot_id(caplog):
         assert len([r for r in caplog.records if r.name == "protocol.bus"]) == 1
     finally:
         b.shutdown()
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=500, deadline=None, derandomize=True)
+@given(st.binary(max_size=64))
+def test_unpack_random_datagrams_raise_only_value_error(buf):
+    try:
+        unpack_datagram(buf)
+    except ValueError:
+        pass
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(st.binary(min_size=udp_bus.HEADER_SIZE - 4, max_size=udp_bus.HEADER_SIZE + 8))
+def test_unpack_random_headers_with_valid_magic(tail):
+    buf = b"FCAN\x01" + tail
+    try:
+        unpack_datagram(buf)
+    except ValueError:
+        pass

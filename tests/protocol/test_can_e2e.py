@@ -114,3 +114,20 @@ def test_receiver_validates_arguments():
         E2EReceiver(timeout=0)
     with pytest.raises(ValueError):
         E2EReceiver(timeout=1, max_delta=15)
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=500, deadline=None, derandomize=True)
+@given(st.sampled_from([c.POSE_BASE_ID | 1, c.STATUS_BASE_ID | 9]), st.binary(max_size=8))
+def test_decode_e2e_random_payloads(arb, data):
+    from protocol.errors import ProtocolError
+    r = E2EReceiver(timeout=1.0)
+    try:
+        st_, name, rid, sig = c.decode_e2e(can.Message(arbitration_id=arb, data=data, is_extended_id=False),
+                                           r, 0.0)
+    except ProtocolError:
+        return
+    assert st_ in (E2EStatus.OK, E2EStatus.WRONG_CRC)
+    assert (sig is not None) == (st_ is E2EStatus.OK)
