@@ -1,0 +1,572 @@
+"""Robot process: one robot's control core in a fixed-rate loop, fed by CAN and Zenoh.
+
+    formation robot SCENARIO --id N [--speed X --epoch E --team T --connect EP --out DIR]
+
+What the robot knows is only what reaches it: encoder estimates, heartbeats and its
+localisation fix on its own CAN channel (``robot<N>``), its leader's and neighbours'
+poses and the obstacle world on Zenoh.
+
+Life cycle
+----------
+1. *arming* (pre-start loop at the control rate): wait for both axes' heartbeats, send
+   Clear_Errors, Set_Controller_Mode(TORQUE, PASSTHROUGH), Set_Axis_State(CLOSED_LOOP),
+   feed the watchdogs with zero torque until both heartbeats report CLOSED_LOOP without
+   error; then declare the liveliness token ``alive/robot/<N>`` and print ``READY robot N``.
+   The pose is published on Zenoh from here on (so followers know their leader at t = 0).
+2. the plant picks the start time t0 once every robot is alive; the robot learns it from
+   the obstacle world (``stamp - t``) and runs its main loop on deadlines
+   ``t0 + phase + k T`` (phase = a fraction of the period after the plant's sensor frames
+   of tick k): read the newest CAN feedback, estimate (odometry + fix), Agent.step, two
+   Set_Input_Torque frames, one Zenoh pose put.
+3. on SIGINT/SIGTERM, or a fault (estop, fatal axis error): zero torque and IDLE to both
+   axes; files are written at exit: ``robot<N>.npz`` (per-tick record) and
+   ``timing-robot<N>.json`` (loop statistics, leader-pose age, counters).
+
+A watchdog trip of an axis is re-armed (clear errors, closed loop) and counted; a stale
+localisation fix (E2E timeout) or a lost leader token holds the robot (zero torque)
+until they are back.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agents import runtime
+from agents.estimator import PoseFilter
+from agents.loop import FixedRateLoop
+from formation.core.agent import Agent, State
+from formation.core.dynamics import body_velocity
+from formation.core.params import RobotParams
+from formation.scenario import ScenarioError, load
+from protocol import can_codec as cc
+from protocol import keys
+from protocol.e2e import E2EReceiver, E2EStatus
+from protocol.errors import ProtocolError
+from protocol.messages import LoopStats, Obstacles, Pose, Status
+from protocol.zenoh_config import AliveWatcher, declare_alive
+
+TWO_PI = 2.0 * math.pi
+PHASE = 0.2                 # fraction of the period between the plant's sensor tick and ours
+PHASE_STAGGER = 0.15        # extra phase per level of the leader chain (leaders tick first)
+PHASE_MAX = 0.8
+ARM_TIMEOUT = 10.0          # wall s to see heartbeats and a closed-loop confirmation
+ARM_RETRY = 0.5             # wall s between re-sent arming requests
+POSE_TIMEOUT_TICKS = 10     # E2E timeout of the localisation fix, in control periods
+FATAL_AXIS_ERRORS = cc.AXIS_ERROR_ESTOP_REQUESTED
+MODE_CODES = {"arming": 0, "run": 1, "hold": 2, "done": 3, "fault": 4, "stopping": 5}
+CAN_MODE = {"arming": cc.MODE_WAITING, "run": cc.MODE_RUNNING, "hold": cc.MODE_WAITING,
+            "done": cc.MODE_DONE, "fault": cc.MODE_FAULT, "stopping": cc.MODE_WAITING}
+
+
+class ArmError(RuntimeError):
+    pass
+
+
+class Robot:
+    def __init__(self, scn, robot_id: int, clock, bus, session, team: str,
+                 out_dir: str | None, phase: float = PHASE, pose_gain: float = 0.1,
+                 stop=None):
+        self.scn = scn
+        self.rid = robot_id
+        self.spec = scn.robot_by_id(robot_id)
+        self.clock = clock
+        self.bus = bus
+        self.session = session
+        self.team = team
+        self.out = Path(out_dir) if out_dir else None
+        self.stop = stop or runtime.StopFlag()
+        self.agent = Agent.from_scenario(scn, robot_id)
+        self.params = RobotParams.nominal(scn)
+        self.rate = scn.control["rate_hz"]
+        self.T = 1.0 / self.rate
+        self.phase = phase * self.T
+        self.left, self.right = cc.axis_nodes(robot_id)
+        self.nodes = (self.left, self.right)
+        self.pose_id = cc.POSE_BASE_ID | robot_id
+        self.leader_id = self.spec.leader if self.spec.role == "follower" else None
+
+        # --- CAN feedback (written by drain_can) ---
+        self.hb: dict[int, tuple[int, int, float]] = {}          # node -> (error, state, t)
+        self.enc_vel = {self.left: 0.0, self.right: 0.0}
+        self.enc_new = {self.left: False, self.right: False}
+        self.fix: tuple[float, float, float] | None = None
+        self.fix_new = False
+        self.pose_rx = E2EReceiver(timeout=POSE_TIMEOUT_TICKS * self.T)
+        self.filter = PoseFilter(pose_gain)
+        self.last_predict_t: float | None = None
+        self.counters = {"can_rx": 0, "can_tx": 0, "can_errors": 0, "pose_not_ok": 0,
+                         "zenoh_errors": 0, "watchdog_rearms": 0, "hold_ticks": 0,
+                         "leader_missing": 0, "pose_timeouts": 0, "stale_fix_ticks": 0}
+
+        # --- Zenoh ---
+        self.poses: dict[int, Pose] = {}
+        self.world: Obstacles | None = None
+        self.t0: float | None = None
+        self.pub_pose = session.declare_publisher(keys.pose_key(team, robot_id))
+        self.pub_status = session.declare_publisher(keys.status_key(team, robot_id))
+        self.sub_poses = session.declare_subscriber(keys.all_poses_key(team), self._on_pose)
+        self.sub_world = session.declare_subscriber(keys.obstacles_key(team), self._on_world)
+        self.leader_watch = (AliveWatcher(session, keys.alive_robot_key(team, self.leader_id))
+                             if self.leader_id is not None else None)
+        self.token = None
+        self.seq = 0
+        self.status_seq = 0
+        self.can_counter = 0
+        self.mode = "arming"
+        self.reason = ""
+
+        # --- per-tick record (scenario ticks k >= 0) ---
+        n = int(math.ceil(scn.duration * self.rate)) + 2
+        self.n_rec = n
+        self.rec = {name: np.full(n, np.nan) for name in (
+            "t", "x_ref", "y_ref", "theta_ref", "v_ref", "w_ref", "tau_right", "tau_left",
+            "s1", "s2", "x_est", "y_est", "theta_est", "v_est", "w_est", "leader_age",
+            "done", "mode")}
+        self.leader_ages: list[float] = []
+        self.loop: FixedRateLoop | None = None
+        self.exit_reason = "running"
+
+    # --- Zenoh callbacks (zenoh threads) ------------------------------------------------
+    def _on_pose(self, sample) -> None:
+        try:
+            p = Pose.decode(sample.payload)
+        except ProtocolError:
+            self.counters["zenoh_errors"] += 1
+            return
+        if p.robot_id != self.rid:
+            self.poses[p.robot_id] = p
+
+    def _on_world(self, sample) -> None:
+        try:
+            w = Obstacles.decode(sample.payload)
+        except ProtocolError:
+            self.counters["zenoh_errors"] += 1
+            return
+        self.world = w
+        if self.t0 is None:
+            self.t0 = round((w.stamp - w.t) / self.T) * self.T
+
+    # --- CAN ------------------------------------------------------------------------------
+    def send(self, msg) -> None:
+        try:
+            self.bus.send(msg)
+            self.counters["can_tx"] += 1
+        except Exception:            # a full/closed bus must not kill the loop
+            self.counters["can_errors"] += 1
+
+    def drain_can(self, now: float) -> None:
+        bus = self.bus
+        while True:
+            msg = bus.recv(0.0)
+            if msg is None:
+                return
+            self.counters["can_rx"] += 1
+            try:
+                if msg.arbitration_id == self.pose_id:
+                    status, _, _, sig = cc.decode_e2e(msg, self.pose_rx, now)
+                    if status is E2EStatus.OK:
+                        self.fix = (sig["x"], sig["y"], sig["theta"])
+                        self.fix_new = True
+                    else:
+                        self.counters["pose_not_ok"] += 1
+                    continue
+                name, node, sig = cc.decode(msg)
+            except ProtocolError:
+                self.counters["can_errors"] += 1
+                continue
+            if node not in self.enc_new:
+                continue
+            if name == cc.NAME_ENCODER_ESTIMATES:
+                self.enc_vel[node] = sig["vel_estimate"]
+                self.enc_new[node] = True
+            elif name == cc.NAME_HEARTBEAT:
+                self.hb[node] = (int(sig["axis_error"]), int(sig["axis_state"]), now)
+
+    def send_torque(self, tau_right: float, tau_left: float) -> None:
+        self.send(cc.set_input_torque(self.right, cc.wheel_to_axis("right", tau_right)))
+        self.send(cc.set_input_torque(self.left, cc.wheel_to_axis("left", tau_left)))
+
+    def send_arm(self) -> None:
+        for node in self.nodes:
+            self.send(cc.clear_errors(node))
+            self.send(cc.set_controller_mode(node, cc.CONTROL_MODE_TORQUE_CONTROL,
+                                             cc.INPUT_MODE_PASSTHROUGH))
+            self.send(cc.set_axis_state(node, cc.AXIS_STATE_CLOSED_LOOP_CONTROL))
+
+    def send_idle(self) -> None:
+        self.send_torque(0.0, 0.0)
+        for node in self.nodes:
+            self.send(cc.set_axis_state(node, cc.AXIS_STATE_IDLE))
+
+    def armed(self, since: float) -> bool:
+        return all(n in self.hb and self.hb[n][2] > since and self.hb[n][0] == 0
+                   and self.hb[n][1] == cc.AXIS_STATE_CLOSED_LOOP_CONTROL for n in self.nodes)
+
+    # --- estimation -----------------------------------------------------------------------
+    def estimate(self, t: float) -> State:
+        if self.enc_new[self.left] and self.enc_new[self.right]:
+            om_r = cc.axis_to_wheel("right", self.enc_vel[self.right]) * TWO_PI
+            om_l = cc.axis_to_wheel("left", self.enc_vel[self.left]) * TWO_PI
+            v, w = body_velocity(om_r, om_l, self.params)
+            dt = 0.0 if self.last_predict_t is None else t - self.last_predict_t
+            self.filter.predict(v, w, dt)
+            self.last_predict_t = t
+            self.enc_new[self.left] = self.enc_new[self.right] = False
+        if self.fix_new:
+            self.filter.correct(*self.fix)
+            self.fix_new = False
+        else:
+            self.counters["stale_fix_ticks"] += 1
+        f = self.filter
+        return State(f.x, f.y, f.theta, f.v, f.w)
+
+    def publish_pose(self, now: float, own: State) -> None:
+        self.seq += 1
+        try:
+            self.pub_pose.put(Pose(self.rid, self.seq, now, own.x, own.y, own.theta,
+                                   own.v, own.w, self.mode).encode())
+        except Exception:
+            self.counters["zenoh_errors"] += 1
+
+    def publish_status(self, now: float) -> None:
+        self.status_seq += 1
+        st = LoopStats()
+        if self.loop is not None and self.loop.stats.n:
+            s = self.loop.stats.summary(last=int(self.rate * 2))
+            st = LoopStats(ticks=s["ticks"], overruns=s["overruns"],
+                           jitter_p50=s["jitter_ms"]["p50"] / 1e3,
+                           jitter_p99=s["jitter_ms"]["p99"] / 1e3,
+                           jitter_max=s["jitter_ms"]["max"] / 1e3,
+                           exec_p50=s["exec_ms"]["p50"] / 1e3, exec_p99=s["exec_ms"]["p99"] / 1e3,
+                           exec_max=s["exec_ms"]["max"] / 1e3)
+        try:
+            self.pub_status.put(Status(self.rid, self.status_seq, max(now, 0.0), self.mode,
+                                       self.reason[:200], st, dict(self.counters)).encode())
+        except Exception:
+            self.counters["zenoh_errors"] += 1
+
+    def send_can_status(self, done: bool) -> None:
+        self.can_counter = (self.can_counter + 1) % 15
+        stats = self.loop.stats if self.loop is not None else None
+        exec_s = 0.0
+        if stats is not None and stats.n:
+            exec_s = min(0.65535, self.clock.to_wall(float(stats._exec[stats.n - 1])))
+        try:
+            self.send(cc.robot_status(
+                self.rid, CAN_MODE.get(self.mode, cc.MODE_WAITING), self.can_counter, done=done,
+                leader_timeout=self.mode == "hold" and self.reason.startswith("leader"),
+                pose_timeout=self.mode == "hold" and self.reason.startswith("pose"),
+                axis_fault=self.mode == "fault", loop_time=exec_s,
+                overruns=min(65535, stats.overruns if stats else 0)))
+        except ProtocolError:
+            self.counters["can_errors"] += 1
+
+    # --- phases -------------------------------------------------------------------------
+    def arm_and_wait_start(self) -> bool:
+        """Pre-start loop: arm, declare liveliness, wait for t0.  False if stopped."""
+        clock = self.clock
+        t_begin = time.monotonic()
+        phase = {"state": "wait_hb", "sent": -math.inf, "sent_wall": 0.0}
+
+        def tick(k, deadline):
+            now = clock.now()
+            self.drain_can(now)
+            st = phase["state"]
+            if st == "wait_hb":
+                if all(n in self.hb for n in self.nodes):
+                    self.send_arm()
+                    phase.update(state="arming", sent=now, sent_wall=time.monotonic())
+            elif st == "arming":
+                self.send_torque(0.0, 0.0)
+                if self.armed(phase["sent"]):
+                    phase["state"] = "armed"
+                    self.token = declare_alive(self.session, keys.alive_robot_key(self.team, self.rid))
+                    runtime.ready_line(f"robot {self.rid}")
+                elif time.monotonic() - phase["sent_wall"] > ARM_RETRY:
+                    self.send_arm()
+                    phase.update(sent=now, sent_wall=time.monotonic())
+            else:
+                self.send_torque(0.0, 0.0)
+                own = self.estimate(deadline)
+                if self.filter.initialised:
+                    self.publish_pose(now, own)
+            if phase["state"] != "armed" and time.monotonic() - t_begin > ARM_TIMEOUT:
+                missing = [n for n in self.nodes if n not in self.hb]
+                raise ArmError(f"axes not armed within {ARM_TIMEOUT:.0f} s "
+                               f"(no heartbeat from nodes {missing})" if missing else
+                               f"axes not armed within {ARM_TIMEOUT:.0f} s (heartbeats: {self.hb})")
+
+        def done() -> bool:
+            if self.stop():
+                return True
+            return (phase["state"] == "armed" and self.t0 is not None
+                    and clock.now() >= self.t0 + self.phase - self.T)
+
+        FixedRateLoop(clock, self.T, t0=clock.now()).run(tick, done)
+        return not self.stop()
+
+    def warm_up(self) -> None:
+        """Run every code path of a tick once off the clock (lazy imports, first-call
+        caches), on a throw-away copy of the agent."""
+        import copy
+        own = State(*self.spec.start)
+        world = self.world
+        obstacles = (np.asarray(world.centers, float).reshape(-1, 2), np.asarray(world.radii, float),
+                     np.asarray(world.velocities, float).reshape(-1, 2))
+        leader = own if self.leader_id is not None else None
+        try:
+            ag = copy.deepcopy(self.agent)
+            ag.step(0.0, own, leader, obstacles, np.zeros((1, 2)))
+            ag.step(self.T, own, leader, obstacles, np.zeros((1, 2)))
+        except Exception:
+            pass
+        stats = __import__("agents.loop", fromlist=["LoopStats"]).LoopStats(self.T, self.clock.to_wall)
+        stats.add(0.0, 0.0, 0.0)
+        stats.add(self.T, self.T, self.T)
+        stats.summary()
+        runtime.percentiles([1.0, 2.0])
+
+    def run(self) -> None:
+        import gc
+        clock = self.clock
+        self.warm_up()
+        gc.collect()
+        gc.freeze()
+        gc.disable()                      # no collector pauses inside ticks
+        self.loop = loop = FixedRateLoop(clock, self.T, t0=self.t0, phase=self.phase)
+        loop.start_at_or_after(clock.now())
+        self.mode = "run"
+        status_every = max(1, int(round(self.rate * clock.speed)))      # ~1 wall second
+        can_status_every = max(1, int(round(self.rate / 10)))
+        last_mode = self.mode
+        T = self.T
+        leader_id = self.leader_id
+        rec = self.rec
+
+        def tick(k, deadline):
+            nonlocal last_mode
+            now = clock.now()
+            self.drain_can(now)
+            t = k * T
+            own = self.estimate(t)
+            # --- health ---
+            hold = None
+            for node in self.nodes:
+                hb = self.hb.get(node)
+                if hb is None:
+                    continue
+                err, state, _ = hb
+                if err & FATAL_AXIS_ERRORS:
+                    self.mode, self.reason = "fault", f"axis {node} error 0x{err:08X}"
+                    self.stop.set()
+                    self.exit_reason = "fault"
+                    return
+                if err & cc.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED or state != cc.AXIS_STATE_CLOSED_LOOP_CONTROL:
+                    # re-arm (once per heartbeat): clear errors, closed loop again
+                    self.counters["watchdog_rearms"] += 1
+                    self.send(cc.clear_errors(node))
+                    self.send(cc.set_axis_state(node, cc.AXIS_STATE_CLOSED_LOOP_CONTROL))
+                    self.hb[node] = (0, cc.AXIS_STATE_CLOSED_LOOP_CONTROL, now)
+            if self.pose_rx.check(now) is E2EStatus.TIMEOUT:
+                hold = "pose timeout"
+            leader = None
+            if leader_id is not None:
+                lp = self.poses.get(leader_id)
+                if lp is None or not self.leader_watch.is_alive(
+                        keys.alive_robot_key(self.team, leader_id)):
+                    hold = hold or "leader lost"
+                    self.counters["leader_missing"] += 1
+                else:
+                    age = now - lp.stamp
+                    self.leader_ages.append(clock.to_wall(age))
+                    if k < self.n_rec:
+                        rec["leader_age"][k] = clock.to_wall(age)
+                    # the leader's fix is of its tick kl; bring it to our tick time t
+                    kl = math.floor((lp.stamp - self.t0) / T)
+                    dt = t - kl * T
+                    x, y, th, v, w = lp.state
+                    if 0.0 < dt < 5 * T:
+                        thm = th + 0.5 * w * dt
+                        x += v * dt * math.cos(thm)
+                        y += v * dt * math.sin(thm)
+                        th += w * dt
+                    leader = State(x, y, th, v, w)
+            if hold is not None:
+                self.counters["hold_ticks"] += 1
+                self.mode, self.reason = "hold", hold
+                self.send_torque(0.0, 0.0)
+                self.publish_pose(now, own)
+                if k < self.n_rec:
+                    rec["t"][k] = t
+                    rec["tau_right"][k] = rec["tau_left"][k] = 0.0
+                    rec["mode"][k] = MODE_CODES["hold"]
+            else:
+                w_ = self.world
+                dtw = t - w_.t
+                obstacles = (np.asarray(w_.centers, float).reshape(-1, 2)
+                             + np.asarray(w_.velocities, float).reshape(-1, 2) * dtw,
+                             np.asarray(w_.radii, float), np.asarray(w_.velocities, float).reshape(-1, 2))
+                others = [p for rid, p in self.poses.items() if rid != self.rid]
+                neighbours = (np.array([(p.x, p.y) for p in others], dtype=float)
+                              if others else np.zeros((0, 2)))
+                cmd = self.agent.step(t, own, leader, obstacles, neighbours)
+                self.send_torque(cmd.tau_right, cmd.tau_left)
+                self.mode = "done" if cmd.done else "run"
+                self.reason = ""
+                self.publish_pose(now, own)
+                if k < self.n_rec:
+                    r = cmd.ref
+                    rec["t"][k] = t
+                    rec["x_ref"][k], rec["y_ref"][k], rec["theta_ref"][k] = r.x, r.y, r.theta
+                    rec["v_ref"][k], rec["w_ref"][k] = r.v, r.w
+                    rec["tau_right"][k], rec["tau_left"][k] = cmd.tau_right, cmd.tau_left
+                    rec["s1"][k], rec["s2"][k] = cmd.s1, cmd.s2
+                    rec["done"][k] = float(cmd.done)
+                    rec["mode"][k] = MODE_CODES[self.mode]
+            if k < self.n_rec:
+                rec["x_est"][k], rec["y_est"][k], rec["theta_est"][k] = own.x, own.y, own.theta
+                rec["v_est"][k], rec["w_est"][k] = own.v, own.w
+            if k % can_status_every == 0:
+                self.send_can_status(self.mode == "done")
+            if k % status_every == 0 or self.mode != last_mode:
+                self.publish_status(now)
+                last_mode = self.mode
+
+        try:
+            loop.run(tick, self.stop)
+        finally:
+            gc.enable()
+        if self.exit_reason == "running":
+            self.exit_reason = "stopped"
+
+    # --- exit -----------------------------------------------------------------------------
+    def timing(self) -> dict:
+        out = {"process": f"robot{self.rid}", "role": self.spec.role, "robot": self.rid,
+               "clock": self.clock.describe(), "rate_hz": self.rate,
+               "phase_ms": self.clock.to_wall(self.phase) * 1e3,
+               "exit": self.exit_reason, "counters": dict(self.counters),
+               "pose_rx": {s.value: n for s, n in self.pose_rx.counts.items()}}
+        if self.loop is not None:
+            out["loop"] = self.loop.stats.summary()
+        if self.leader_id is not None:
+            pa = runtime.percentiles(np.asarray(self.leader_ages) * 1e3)
+            out["leader_pose_age_ms"] = pa
+        return out
+
+    def write_files(self) -> None:
+        if self.out is None:
+            return
+        rec = dict(self.rec)
+        if self.loop is not None:
+            smp = self.loop.stats.samples()
+            rec.update({f"loop_{k}": v for k, v in smp.items()})
+        rec["leader_ages_ms"] = np.asarray(self.leader_ages) * 1e3
+        runtime.atomic_save_npz(self.out / f"robot{self.rid}.npz", **rec)
+        runtime.atomic_write_json(self.out / f"timing-robot{self.rid}.json", self.timing())
+
+    def shutdown(self) -> None:
+        self.mode = "stopping"
+        try:
+            self.drain_can(self.clock.now())
+            self.send_idle()
+        except Exception:
+            pass
+        try:
+            self.publish_status(self.clock.now())
+        except Exception:
+            pass
+        try:
+            self.write_files()
+        finally:
+            for ent in (self.token, self.leader_watch, self.sub_poses, self.sub_world):
+                try:
+                    if ent is None:
+                        continue
+                    (ent.close if hasattr(ent, "close") else ent.undeclare)()
+                except Exception:
+                    pass
+
+
+def chain_depth(scn, robot_id: int) -> int:
+    spec, depth = scn.robot_by_id(robot_id), 0
+    while spec.role == "follower":
+        spec, depth = scn.robot_by_id(spec.leader), depth + 1
+    return depth
+
+
+def default_phase(scn, robot_id: int) -> float:
+    """Leaders tick first after the sensor frames, each follower level a bit later, so a
+    follower uses its leader's pose of the same tick."""
+    return min(PHASE_MAX, PHASE + PHASE_STAGGER * chain_depth(scn, robot_id))
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    runtime.add_common_args(ap)
+    ap.add_argument("--id", type=int, required=True, help="robot id in the scenario")
+    ap.add_argument("--phase", type=float, default=None,
+                    help="tick offset after the plant's sensor frames, fraction of the period "
+                    f"(default {PHASE} + {PHASE_STAGGER} per leader-chain level)")
+    ap.add_argument("--pose-gain", type=float, default=0.1,
+                    help="complementary-filter gain of the localisation fix (1 = raw fix)")
+
+
+def run(args) -> int:
+    """``formation robot``: ScenarioError / UsageError propagate (one line, exit 2)."""
+    from formation.cli import UsageError
+    prog = f"robot{args.id}"
+    scn = load(args.scenario)
+    try:
+        scn.robot_by_id(args.id)
+    except KeyError:
+        raise ScenarioError(f"{args.scenario}: robots: no robot with id {args.id}") from None
+    if args.phase is None:
+        args.phase = default_phase(scn, args.id)
+    if not args.speed > 0 or not 0.0 <= args.phase < 1.0 or not 0.0 < args.pose_gain <= 1.0:
+        raise UsageError("--speed must be > 0, --phase in [0, 1), --pose-gain in (0, 1]")
+    stop = runtime.StopFlag().install()
+    sys.setswitchinterval(0.0005)         # zenoh callback threads give the GIL back fast
+    clock = runtime.make_clock(args)
+    team = runtime.team_name(scn, args.team)
+    bus = runtime.open_can(args.can_interface, args.id)
+    session = runtime.open_zenoh(args.connect, args.listen)
+    robot = Robot(scn, args.id, clock, bus, session, team, args.out, phase=args.phase,
+                  pose_gain=args.pose_gain, stop=stop)
+    rc = 0
+    try:
+        if robot.arm_and_wait_start():
+            robot.run()
+        if robot.exit_reason == "fault":
+            runtime.log(prog, f"fault: {robot.reason}")
+            rc = 1
+    except ArmError as e:
+        runtime.log(prog, f"error: {e}")
+        robot.exit_reason = "arm_failed"
+        rc = 1
+    finally:
+        robot.shutdown()
+        try:
+            session.close()
+        except Exception:
+            pass
+        bus.shutdown()
+    return rc
+
+
+def register_cli(sub) -> None:
+    p = sub.add_parser("robot", help="one robot process (CAN + Zenoh)")
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def main(argv=None) -> int:
+    from formation.cli import main as cli_main
+    return cli_main(["robot", *(sys.argv[1:] if argv is None else argv)])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,137 @@
+"""What the robot and plant processes share: command-line options, clock, buses, Zenoh,
+signals, atomic file writes.
+
+Common options of ``formation plant`` and ``formation robot`` (the launcher passes them)::
+
+    --speed X          clock speed (1 = real time)
+    --epoch E          time.monotonic() reading shared by every process of a run
+    --team NAME        Zenoh key chunk of this run (isolates concurrent runs)
+    --connect EP       Zenoh endpoint to connect to (repeatable), tcp/127.0.0.1:<port>
+    --can-interface I  python-can interface: auto | socketcan | formation_udp | virtual
+    --out DIR          where per-process files go (timing json, records)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import sys
+import tempfile
+import threading
+from pathlib import Path
+from typing import Any
+
+from formation.clock import from_args
+
+
+def add_common_args(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("scenario", help="scenario TOML file")
+    ap.add_argument("--speed", type=float, default=1.0, help="clock speed (default 1 = real time)")
+    ap.add_argument("--epoch", type=float, default=None,
+                    help="shared clock epoch (time.monotonic() of the launcher); default: now")
+    ap.add_argument("--team", default=None, help="Zenoh team key chunk (default: scenario name)")
+    ap.add_argument("--connect", action="append", default=[],
+                    help="Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
+    ap.add_argument("--listen", action="append", default=None,
+                    help="Zenoh endpoint to listen on (default tcp/127.0.0.1:<ephemeral>)")
+    ap.add_argument("--can-interface", default="auto",
+                    help="python-can interface: auto | socketcan | formation_udp (default auto)")
+    ap.add_argument("--out", default=None, help="directory for timing.json and records")
+
+
+def team_name(scn, team: str | None) -> str:
+    if team:
+        return team
+    return re.sub(r"[^A-Za-z0-9_\-]", "_", scn.name)[:64] or "formation"
+
+
+def open_can(interface: str, robot_id: int, **kw):
+    """The CAN bus of robot ``robot_id``: its own channel (socketcan vcan<r> when that
+    interface exists, else the loopback fallback channel robot<r>)."""
+    from protocol.bus import open_bus
+    return open_bus(interface=interface, robot_id=robot_id, **kw)
+
+
+def open_zenoh(connect: list[str], listen: list[str] | None):
+    from protocol.zenoh_config import open_session, peer_config
+    return open_session(peer_config(connect=connect, listen=listen))
+
+
+def make_clock(args):
+    if not args.speed > 0:
+        raise SystemExit(2)
+    return from_args(args.speed, args.epoch)
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM; the loops poll it (no exception in the middle of a tick)."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signal: int | None = None
+
+    def install(self) -> "StopFlag":
+        def handler(signum, _frame):
+            if self.signal is None:
+                self.signal = signum
+            self.event.set()
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+        return self
+
+    def __call__(self) -> bool:
+        return self.event.is_set()
+
+    def set(self) -> None:
+        self.event.set()
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, allow_nan=False, default=float) + "\n").encode())
+
+
+def atomic_save_npz(path: Path, **arrays) -> None:
+    import io
+
+    import numpy as np
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def ready_line(what: str) -> None:
+    """One line on stdout the launcher (and tests) may wait for."""
+    print(f"READY {what}", flush=True)
+
+
+def log(prog: str, msg: str) -> None:
+    print(f"{prog}: {msg}", file=sys.stderr, flush=True)
+
+
+def percentiles(values, qs=(50, 99)) -> dict:
+    import numpy as np
+    a = np.asarray(values, dtype=float)
+    a = a[np.isfinite(a)]
+    if len(a) == 0:
+        return {f"p{q}": None for q in qs} | {"max": None, "n": 0}
+    out = {f"p{q}": float(np.percentile(a, q)) for q in qs}
+    out["max"] = float(a.max())
+    out["n"] = int(len(a))
+    return out
