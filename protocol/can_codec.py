@@ -14,7 +14,7 @@ cmd   message                DLC    signals (byte offset)                       
 ====  =====================  =====  =============================================  =========
 0x01  Heartbeat              8      axis_error u32 (0), axis_state u8 (4),         axis->host
                                     procedure_result u8 (5), trajectory_done_flag
-                                    bit 0 of byte 6
+                                    u8 0/1 (6)
 0x02  Estop                  0      -                                              host->axis
 0x07  Set_Axis_State         4      axis_requested_state u32 (0)                   host->axis
 0x09  Get_Encoder_Estimates  8      pos_estimate f32 turns (0), vel_estimate f32   axis->host

@@ -241,6 +241,10 @@ def test_decoded_out_of_range_rejected():
     with pytest.raises(ProtocolError) as e:
         c.decode(_with_crc(c.STATUS_BASE_ID | 2, bytes(st_[1:])))
     assert e.value.kind == "out_of_range"
+    # Trajectory_Done_Flag is a u8 holding 0/1
+    with pytest.raises(ProtocolError) as e:
+        c.decode(can.Message(arbitration_id=0x061, data=bytes.fromhex("0000000001000200"), is_extended_id=False))
+    assert e.value.kind == "out_of_range"
     # NaN encoder estimate
     nan = struct.pack("<ff", math.nan, 0.0)
     with pytest.raises(ProtocolError) as e:
