@@ -16,10 +16,21 @@ import numpy as np
 
 from .core.agent import Agent, State
 from .core.dynamics import Plant
+from .core.slot import SENSE_RANGE
 from .core.world import Obstacles
 from .report import FLOAT_COLUMNS, rows_from_grid
 
 SETTLE = 1.0    # s every robot must stay done before the run ends early
+
+
+def _neighbours(xy: np.ndarray, pts: list, reach: float) -> list[list]:
+    """For each robot, the positions of the others within ``reach`` (per axis)."""
+    n = len(pts)
+    if n <= 8:
+        return [pts[:i] + pts[i + 1:] for i in range(n)]
+    close = np.abs(xy[:, None, :] - xy[None, :, :]).max(axis=2) < reach
+    np.fill_diagonal(close, False)
+    return [[pts[j] for j in np.flatnonzero(row).tolist()] for row in close]
 
 
 @dataclass
@@ -44,7 +55,8 @@ def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
     n = len(ids)
     rec = {c: np.zeros((n_ticks, n)) for c in FLOAT_COLUMNS}
     tau = np.zeros((n, 2))
-    others = [np.array([j for j in range(n) if j != i], dtype=int) for i in range(n)]
+    # neighbours a follower's safety filter may need to look at (Chebyshev pre-filter)
+    near_range = 2 * scn.robot["body_radius"] + scn.follower["safety_margin"] + SENSE_RANGE + 0.5
     settled_since: float | None = None
     t0 = time.perf_counter()
     last_print = t0
@@ -53,12 +65,13 @@ def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
         t = k * dt
         obstacles = world.at(t)
         s = plant.state
-        xy = s[:, :2].copy()
-        states = [State(*row) for row in s.tolist()]
+        rows = s.tolist()
+        states = [State(*row) for row in rows]
+        neighbours = _neighbours(s[:, :2], [r[:2] for r in rows], near_range)
         all_done = True
         for i, spec, li in order:
             cmd = agents[spec.id].step(t, states[i], states[li] if li is not None else None,
-                                       obstacles, xy[others[i]])
+                                       obstacles, neighbours[i])
             tau[i, 0], tau[i, 1] = cmd.tau_right, cmd.tau_left
             ref = cmd.ref
             rec["x_ref"][k, i], rec["y_ref"][k, i], rec["theta_ref"][k, i] = ref.x, ref.y, ref.theta

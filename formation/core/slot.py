@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from .kanayama import wrap
 
 GAMMA = 1.5             # 1/s, barrier rate
@@ -101,18 +99,17 @@ class FollowerPlanner:
         uy = fvy + c["k_slot"] * (sy - self.y)
         self.filtered = False
         margin = c["safety_margin"]
+        reach_far = self.body + margin + SENSE_RANGE
         centers, radii, vels = obstacles
-        if len(radii):
-            near = np.hypot(centers[:, 0] - self.x, centers[:, 1] - self.y) - radii
-            for i in np.flatnonzero(near < self.body + margin + SENSE_RANGE).tolist():
-                ux, uy = self._barrier(ux, uy, centers[i, 0], centers[i, 1],
-                                       radii[i] + self.body + margin, vels[i, 0], vels[i, 1])
-        if neighbours is not None and len(neighbours):
-            nb = np.asarray(neighbours, dtype=float).reshape(-1, 2)
-            near = np.hypot(nb[:, 0] - self.x, nb[:, 1] - self.y)
-            for i in np.flatnonzero(near < 2 * self.body + margin + SENSE_RANGE).tolist():
-                ux, uy = self._barrier(ux, uy, nb[i, 0], nb[i, 1],
-                                       2 * self.body + margin, 0.0, 0.0)
+        for (cx, cy), ro, (ovx, ovy) in zip(centers.tolist(), radii.tolist(), vels.tolist()):
+            if abs(cx - self.x) < ro + reach_far and abs(cy - self.y) < ro + reach_far:
+                ux, uy = self._barrier(ux, uy, cx, cy, ro + self.body + margin, ovx, ovy)
+        if neighbours is not None:
+            pairs = neighbours.tolist() if hasattr(neighbours, "tolist") else neighbours
+            reach = 2 * self.body + margin
+            for nx, ny in pairs:
+                if abs(nx - self.x) < reach + SENSE_RANGE and abs(ny - self.y) < reach + SENSE_RANGE:
+                    ux, uy = self._barrier(ux, uy, nx, ny, reach, 0.0, 0.0)
         return ux, uy
 
     def step(self, leader, obstacles, neighbours, dt: float):
