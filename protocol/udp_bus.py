@@ -33,6 +33,10 @@ Use from the command line (the package registers the ``can.interface`` entry poi
     python -m can.logger -i formation_udp -c formation       # the shared bus
     python -m can.player -i formation_udp -c robot1 log.asc
 
+Peers for tests and benchmarks: ``python -m protocol.udp_bus echo|sink|selftest --channel C``
+(``echo`` answers every frame with id + 1, ``sink`` counts; both print ``ready <pid>`` once
+joined and a JSON report when they get the stop frame, id 0x7FF data ``STOP``).
+
 or from Python: ``can.Bus(interface="formation_udp", channel="robot1")`` /
 ``protocol.bus.open_bus("formation_udp", "robot1")``.
 
@@ -316,10 +320,13 @@ def main(argv=None) -> int:
     p.add_argument("--channel", default="formation")
     p.add_argument("--offset", type=int, default=1)
     p.add_argument("--frames", type=int, default=100)
+    p.add_argument("--ifname", default="lo")
+    p.add_argument("--local-address", default="127.0.0.1")
+    p.add_argument("--ttl", type=int, default=0)
     a = p.parse_args(argv)
     if a.mode == "selftest":
         return _selftest(a.channel, a.frames)
-    return _peer(a.mode, a.channel, a.offset)
+    return _peer(a.mode, a.channel, a.offset, ifname=a.ifname, local_address=a.local_address, ttl=a.ttl)
 
 
 if __name__ == "__main__":
