@@ -1,6 +1,7 @@
 """Loopback UDP fallback bus, in one process: CAN semantics, malformed datagrams, loopback pinning."""
 
 import logging
+import os
 import socket
 import struct
 
@@ -27,7 +28,8 @@ def buses(request):
 
 
 def _chan(request_name: str) -> str:
-    return "t-" + request_name[-40:]
+    """A channel private to this test and this process (concurrent test runs do not mix)."""
+    return f"t{os.getpid()}-{request_name[-40:]}"
 
 
 FRAMES = [
@@ -196,3 +198,15 @@ def test_unpack_random_headers_with_valid_magic(tail):
         unpack_datagram(buf)
     except ValueError:
         pass
+
+
+def test_open_bus_auto_prefers_socketcan_when_the_interface_exists(monkeypatch, caplog):
+    import protocol.bus as pb
+    calls = []
+    monkeypatch.setattr(pb, "socketcan_available", lambda ch: ch == "vcan4")
+    monkeypatch.setattr(pb.can, "Bus", lambda **kw: calls.append(kw) or "socketcan-bus")
+    with caplog.at_level(logging.INFO, logger="protocol.bus"):
+        assert pb.open_bus(robot_id=4) == "socketcan-bus"
+    assert calls == [{"interface": "socketcan", "channel": "vcan4"}]
+    lines = [r.getMessage() for r in caplog.records if r.name == "protocol.bus"]
+    assert len(lines) == 1 and "socketcan" in lines[0] and "vcan4" in lines[0]
