@@ -56,9 +56,9 @@ SECTIONS: dict[str, dict[str, tuple[str, Any]]] = {
         "k1": ("float+", 3.0),                 # Kanayama gains, eq. (20)
         "k2": ("float+", 25.0),
         "k3": ("float+", 8.0),
-        "beta": ("float+", 15.0),              # PI sliding-surface integral parameter, eq. (40)
+        "beta": ("float+", 25.0),              # PI sliding-surface integral parameter, eq. (40)
         "k_v": ("float0", 4.0),                # switching gains k, eq. (44) (on v' and w')
-        "k_w": ("float0", 8.0),
+        "k_w": ("float0", 4.0),
         "epsilon": ("float+", 0.05),           # boundary layer of sat(S, eps), eq. (55)
         "switching": ("choice:sat,sgn", "sat"),
         "anti_windup": ("bool", True),
