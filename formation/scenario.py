@@ -81,6 +81,16 @@ SECTIONS: dict[str, dict[str, tuple[str, Any]]] = {
         "max_speed": ("float+", 1.0),          # m/s, follower reference speed limit
         "max_turn_rate": ("float+", 2.0),
         "max_accel": ("float+", 1.0),
+        "staleness_limit": ("float+", 0.5),    # s: older leader pose -> controlled stop
+        "prediction": ("bool", True),          # predict the leader's pose to "now"
+    },
+    "link": {                                   # impairment of every Zenoh pose link
+        "latency": ("float0", 0.0),            # s, mean one-way
+        "jitter": ("float0", 0.0),             # s, standard deviation
+        "drop": ("prob", 0.0),                 # long-run probability a sample is lost
+        "burst": ("float0", 0.0),              # mean burst length (Gilbert-Elliott); 0 = iid
+        "duplicate": ("prob", 0.0),            # probability a sample arrives twice
+        "reorder": ("bool", True),             # jitter may reorder samples
     },
 }
 ROBOT_KEYS: dict[str, tuple[str, Any]] = {
@@ -97,7 +107,12 @@ OBSTACLE_KEYS: dict[str, tuple[str, Any]] = {
     "radius": ("float+", REQUIRED),
     "velocity": ("xy", (0.0, 0.0)),
 }
-ARRAYS = {"robots": ROBOT_KEYS, "obstacles": OBSTACLE_KEYS}
+OUTAGE_KEYS: dict[str, tuple[str, Any]] = {
+    "robot": ("int+", 0),                       # the listening robot; 0 = every link
+    "start": ("float0", REQUIRED),
+    "duration": ("float+", REQUIRED),
+}
+ARRAYS = {"robots": ROBOT_KEYS, "obstacles": OBSTACLE_KEYS, "outages": OUTAGE_KEYS}
 
 
 # --- typed result -------------------------------------------------------------------------
@@ -196,6 +211,11 @@ def _check(value: Any, kind: str, where: str) -> Any:
             raise fail("expected a number > 0")
         if kind == "float0" and value < 0:
             raise fail("expected a number >= 0")
+        return value
+    if kind == "prob":
+        value = _check(value, "float0", where)
+        if value >= 1.0:
+            raise fail("expected a probability in [0, 1)")
         return value
     if kind in ("pose", "xy", "float2"):
         n = 3 if kind == "pose" else 2
@@ -305,8 +325,9 @@ def parse(data: dict[str, Any], path: str = "<scenario>") -> Scenario:
         robot=sections["robot"], plant=plant, control=sections["control"],
         planner=sections["planner"], follower=sections["follower"],
         robots=tuple(robots), obstacles=obstacles,
-        extra={k: v for k, v in sections.items() if k not in
-               {"scenario", "robot", "plant", "control", "planner", "follower"}},
+        extra={**{k: v for k, v in sections.items() if k not in
+                  {"scenario", "robot", "plant", "control", "planner", "follower"}},
+               "outages": tuple(arrays["outages"])},
     )
 
 

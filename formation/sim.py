@@ -16,6 +16,8 @@ import numpy as np
 
 from .core.agent import Agent, State
 from .core.dynamics import Plant
+from .core.leader_estimate import LeaderEstimate
+from .core.link import Link, LinkSpec
 from .core.slot import SENSE_RANGE
 from .core.world import Obstacles
 from .report import FLOAT_COLUMNS, rows_from_grid
@@ -57,6 +59,15 @@ def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
     tau = np.zeros((n, 2))
     # neighbours a follower's safety filter may need to look at (Chebyshev pre-filter)
     near_range = 2 * scn.robot["body_radius"] + scn.follower["safety_margin"] + SENSE_RANGE + 0.5
+    # every follower hears its leader's pose through an impaired link (ideal by default)
+    links, beliefs = {}, {}
+    for r in scn.robots:
+        if r.role == "follower":
+            spec = LinkSpec.from_scenario(scn, r.id)
+            if not spec.ideal:
+                links[r.id] = Link(spec, seed=scn.seed * 1009 + r.id)
+                beliefs[r.id] = LeaderEstimate(scn.follower["staleness_limit"],
+                                               scn.follower["prediction"])
     settled_since: float | None = None
     t0 = time.perf_counter()
     last_print = t0
@@ -70,8 +81,14 @@ def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
         neighbours = _neighbours(s[:, :2], [r[:2] for r in rows], near_range)
         all_done = True
         for i, spec, li in order:
-            cmd = agents[spec.id].step(t, states[i], states[li] if li is not None else None,
-                                       obstacles, neighbours[i])
+            leader = states[li] if li is not None else None
+            if spec.id in links:
+                link, belief = links[spec.id], beliefs[spec.id]
+                link.push(t, (k, t, leader))
+                for seq, stamp, sample in link.pop_ready(t):
+                    belief.receive(seq, stamp, sample)
+                leader = belief.estimate(t)
+            cmd = agents[spec.id].step(t, states[i], leader, obstacles, neighbours[i])
             tau[i, 0], tau[i, 1] = cmd.tau_right, cmd.tau_left
             ref = cmd.ref
             rec["x_ref"][k, i], rec["y_ref"][k, i], rec["theta_ref"][k, i] = ref.x, ref.y, ref.theta

@@ -82,6 +82,8 @@ class Agent:
 
     def step(self, t: float, own: State, leader: State | None = None,
              obstacles=None, neighbours=None) -> Command:
+        """One control tick at time t.  A follower given ``leader=None`` (lost or stale)
+        brings its reference to a controlled stop and rejoins once a leader is given."""
         dt = 0.0 if self.last_t is None else max(0.0, t - self.last_t)
         self.last_t = t
         if self.role == "leader":
@@ -90,13 +92,15 @@ class Agent:
                     and math.hypot(own.x - self.planner.gx, own.y - self.planner.gy)
                     <= self.goal_tolerance)
         else:
-            if leader is None:
-                raise ValueError(f"follower {self.id} needs its leader's state")
-            xr, yr, thr, vr, wr = self.planner.step(leader, obstacles, neighbours, dt)
-            sx, sy = self.planner.slot(leader)
-            done = (abs(own.v) < REST_SPEED and abs(own.w) < REST_SPEED
-                    and abs(leader.v) < REST_SPEED
-                    and math.hypot(own.x - sx, own.y - sy) <= SLOT_TOLERANCE)
+            if leader is None:            # no usable leader pose: controlled stop
+                xr, yr, thr, vr, wr = self.planner.hold(dt)
+                done = False
+            else:
+                xr, yr, thr, vr, wr = self.planner.step(leader, obstacles, neighbours, dt)
+                sx, sy = self.planner.slot(leader)
+                done = (abs(own.v) < REST_SPEED and abs(own.w) < REST_SPEED
+                        and abs(leader.v) < REST_SPEED
+                        and math.hypot(own.x - sx, own.y - sy) <= SLOT_TOLERANCE)
         c = self.control
         e1, e2, e3 = tracking_error(xr, yr, thr, own.x, own.y, own.theta)   # (17)
         v_c, w_c = kanayama(e1, e2, e3, vr, wr, c["k1"], c["k2"], c["k3"])   # (20)

@@ -112,6 +112,10 @@ class FollowerPlanner:
                     ux, uy = self._barrier(ux, uy, nx, ny, reach, 0.0, 0.0)
         return ux, uy
 
+    def hold(self, dt: float):
+        """No usable leader pose: decelerate the reference to a controlled stop."""
+        return self._advance(0.0, 0.0, dt)
+
     def step(self, leader, obstacles, neighbours, dt: float):
         """Advance the follower's reference by dt; returns (x, y, theta, v, w)."""
         c = self.cfg
@@ -135,6 +139,10 @@ class FollowerPlanner:
                 w_des = turn
         else:
             v_des = w_des = 0.0
+        return self._advance(v_des, w_des, dt)
+
+    def _advance(self, v_des: float, w_des: float, dt: float):
+        c = self.cfg
         v_des = min(c["max_speed"], max(0.0, v_des))
         w_des = min(c["max_turn_rate"], max(-c["max_turn_rate"], w_des))
         dv = c["max_accel"] * dt
