@@ -62,7 +62,8 @@ _EXTRA_COMMANDS: list = []
 
 
 def _register_optional() -> None:
-    for mod in ("formation.launch", "agents.robot", "plant.process", "protocol.zenoh_config",
+    for mod in ("formation.sweep", "formation.launch", "agents.robot", "plant.process",
+                "protocol.zenoh_config",
                 "benchmarks"):
         try:
             module = __import__(mod, fromlist=["register_cli"])
