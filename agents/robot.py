@@ -69,7 +69,7 @@ class ArmError(RuntimeError):
 
 class Robot:
     def __init__(self, scn, robot_id: int, clock, bus, session, team: str,
-                 out_dir: str | None, phase: float = PHASE, pose_gain: float = 0.1,
+                 out_dir: str | None, phase: float = PHASE, pose_gain: float = 0.02,
                  stop=None):
         self.scn = scn
         self.rid = robot_id
@@ -96,6 +96,7 @@ class Robot:
         self.enc_new = {self.left: False, self.right: False}
         self.fix: tuple[float, float, float] | None = None
         self.fix_new = False
+        self.fix_counter = -1
         self.pose_rx = E2EReceiver(timeout=POSE_TIMEOUT_TICKS * self.T)
         self.filter = PoseFilter(pose_gain)
         self.last_predict_t: float | None = None
@@ -171,6 +172,7 @@ class Robot:
                     status, _, _, sig = cc.decode_e2e(msg, self.pose_rx, now)
                     if status is E2EStatus.OK:
                         self.fix = (sig["x"], sig["y"], sig["theta"])
+                        self.fix_counter = int(sig["counter"])
                         self.fix_new = True
                     else:
                         self.counters["pose_not_ok"] += 1
@@ -208,7 +210,10 @@ class Robot:
                    and self.hb[n][1] == cc.AXIS_STATE_CLOSED_LOOP_CONTROL for n in self.nodes)
 
     # --- estimation -----------------------------------------------------------------------
-    def estimate(self, t: float) -> State:
+    def estimate(self, t: float, tick_index: int | None = None) -> State:
+        """Own state at tick time t.  With ``tick_index`` (the clock's grid index of this
+        tick) a fix whose alive counter belongs to an earlier tick is not blended in
+        (odometry carries the estimate) and is counted as stale."""
         if self.enc_new[self.left] and self.enc_new[self.right]:
             om_r = cc.axis_to_wheel("right", self.enc_vel[self.right]) * TWO_PI
             om_l = cc.axis_to_wheel("left", self.enc_vel[self.left]) * TWO_PI
@@ -217,7 +222,8 @@ class Robot:
             self.filter.predict(v, w, dt)
             self.last_predict_t = t
             self.enc_new[self.left] = self.enc_new[self.right] = False
-        if self.fix_new:
+        if self.fix_new and (tick_index is None or self.fix_counter == tick_index % 15
+                             or not self.filter.initialised):
             self.filter.correct(*self.fix)
             self.fix_new = False
         else:
@@ -315,9 +321,7 @@ class Robot:
         caches), on a throw-away copy of the agent."""
         import copy
         own = State(*self.spec.start)
-        world = self.world
-        obstacles = (np.asarray(world.centers, float).reshape(-1, 2), np.asarray(world.radii, float),
-                     np.asarray(world.velocities, float).reshape(-1, 2))
+        obstacles = (np.array([[own.x + 50.0, own.y + 50.0]]), np.array([1.0]), np.zeros((1, 2)))
         leader = own if self.leader_id is not None else None
         try:
             ag = copy.deepcopy(self.agent)
@@ -334,12 +338,11 @@ class Robot:
     def run(self) -> None:
         import gc
         clock = self.clock
-        self.warm_up()
         gc.collect()
         gc.freeze()
         gc.disable()                      # no collector pauses inside ticks
         self.loop = loop = FixedRateLoop(clock, self.T, t0=self.t0, phase=self.phase)
-        loop.start_at_or_after(clock.now())
+        loop.k = 0                        # a late first tick runs late, then skips
         self.mode = "run"
         status_every = max(1, int(round(self.rate * clock.speed)))      # ~1 wall second
         can_status_every = max(1, int(round(self.rate / 10)))
@@ -347,13 +350,14 @@ class Robot:
         T = self.T
         leader_id = self.leader_id
         rec = self.rec
+        tick_base = int(round(self.t0 / T))
 
         def tick(k, deadline):
             nonlocal last_mode
             now = clock.now()
             self.drain_can(now)
             t = k * T
-            own = self.estimate(t)
+            own = self.estimate(t, tick_base + k)
             # --- health ---
             hold = None
             for node in self.nodes:
@@ -511,7 +515,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--phase", type=float, default=None,
                     help="tick offset after the plant's sensor frames, fraction of the period "
                     f"(default {PHASE} + {PHASE_STAGGER} per leader-chain level)")
-    ap.add_argument("--pose-gain", type=float, default=0.1,
+    ap.add_argument("--pose-gain", type=float, default=0.02,
                     help="complementary-filter gain of the localisation fix (1 = raw fix)")
 
 
@@ -538,6 +542,7 @@ def run(args) -> int:
                   pose_gain=args.pose_gain, stop=stop)
     rc = 0
     try:
+        robot.warm_up()
         if robot.arm_and_wait_start():
             robot.run()
         if robot.exit_reason == "fault":

@@ -92,7 +92,6 @@ class PlantProcess:
         self.counters = {"can_rx": 0, "can_tx": 0, "can_errors": 0, "decode_errors": 0,
                          "foreign_frames": 0, "robot_status_rx": 0, "watchdog_trips": 0, "estops": 0,
                          "sensor_late": 0, "wakes": 0, "physics_steps": 0}
-        self.pose_counter = {rid: 0 for rid in self.ids}
         self.t0: float | None = None
         self.t_phys: float | None = None                # clock time the physics state is at
         self.pub_world = session.declare_publisher(keys.obstacles_key(team))
@@ -202,14 +201,17 @@ class PlantProcess:
         self.record(0, np.zeros((self.n, 2)))
 
     # --- outputs -----------------------------------------------------------------------
-    def send_sensors(self) -> None:
+    def send_sensors(self, tick_time: float) -> None:
+        """Encoder estimates and localisation fixes of the grid tick at ``tick_time``.
+
+        The fix's E2E alive counter is the clock's tick index mod 15 (so +1 per frame, and
+        a robot can tell a fix of an earlier tick from the current one)."""
         pose = self.loc.measure(self.plant.state)
+        c = int(round(tick_time / self.T)) % 15
         for i, rid in enumerate(self.ids):
             bus = self.buses[rid]
             for ax in self.robot_axes[i]:
                 self.send(bus, cc.encoder_estimates(ax.node_id, ax.pos, ax.vel))
-            c = self.pose_counter[rid]
-            self.pose_counter[rid] = (c + 1) % 15
             try:
                 self.send(bus, cc.pose(rid, float(pose[i, 0]), float(pose[i, 1]),
                                        float(pose[i, 2]), c))
@@ -271,7 +273,7 @@ class PlantProcess:
             if now >= next_tick:
                 self.integrate_to(next_tick)          # the state exactly at the tick
                 self.sensor_lat.append(clock.to_wall(now - next_tick))
-                self.send_sensors()
+                self.send_sensors(next_tick)
                 missed = int((now - next_tick) // T)
                 if missed:
                     self.counters["sensor_late"] += missed

@@ -1,0 +1,1 @@
+from stack_helpers import procs  # noqa: F401  (fixture)

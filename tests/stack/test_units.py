@@ -1,0 +1,89 @@
+"""Axis state machine, localisation, estimator, merge helpers (no processes)."""
+import math
+
+import numpy as np
+import pytest
+
+from agents.estimator import PoseFilter
+from formation.launch import _ffill
+from plant.axis import Axis
+from plant.localisation import Localisation
+from protocol import can_codec as cc
+
+
+def armed_axis(t=0.0):
+    a = Axis(3, "right", watchdog_timeout=0.1, torque_limit=1.0)
+    a.set_controller_mode(cc.CONTROL_MODE_TORQUE_CONTROL, cc.INPUT_MODE_PASSTHROUGH)
+    a.set_axis_state(cc.AXIS_STATE_CLOSED_LOOP_CONTROL, t)
+    return a
+
+
+def test_axis_idle_until_closed_loop_and_torque_ignored_when_idle():
+    a = Axis(2, "left", 0.1, 1.0)
+    assert a.state == cc.AXIS_STATE_IDLE
+    a.set_input_torque(0.5, 0.0)
+    assert a.torque() == 0.0
+    a.set_axis_state(cc.AXIS_STATE_CLOSED_LOOP_CONTROL, 0.0)   # not in torque mode: refused
+    assert a.state == cc.AXIS_STATE_IDLE
+    a = armed_axis()
+    a.set_input_torque(0.5, 0.01)
+    assert a.torque() == 0.5
+    a.set_input_torque(5.0, 0.02)
+    assert a.torque() == 1.0                                   # motor limit
+    left = Axis(2, "left", 0.1, 1.0)
+    left.set_controller_mode(cc.CONTROL_MODE_TORQUE_CONTROL, 1)
+    left.set_axis_state(cc.AXIS_STATE_CLOSED_LOOP_CONTROL, 0.0)
+    left.set_input_torque(-0.3, 0.0)                           # mirrored motor
+    assert left.wheel_torque() == pytest.approx(0.3)
+
+
+def test_watchdog_trips_then_needs_clear_and_rearm():
+    a = armed_axis(0.0)
+    a.set_input_torque(0.4, 0.05)
+    assert not a.check_watchdog(0.14)
+    assert a.check_watchdog(0.16)
+    assert a.error & cc.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED
+    assert a.state == cc.AXIS_STATE_IDLE and a.torque() == 0.0
+    a.set_axis_state(cc.AXIS_STATE_CLOSED_LOOP_CONTROL, 0.2)   # refused while the error is set
+    assert a.state == cc.AXIS_STATE_IDLE
+    a.clear_errors()
+    a.set_axis_state(cc.AXIS_STATE_CLOSED_LOOP_CONTROL, 0.2)
+    assert a.state == cc.AXIS_STATE_CLOSED_LOOP_CONTROL and a.error == 0
+    assert a.watchdog_trips == 1
+
+
+def test_estop_goes_idle_with_error():
+    a = armed_axis()
+    a.set_input_torque(0.5, 0.0)
+    a.estop()
+    assert a.state == cc.AXIS_STATE_IDLE and a.torque() == 0.0
+    assert a.error & cc.AXIS_ERROR_ESTOP_REQUESTED
+
+
+def test_encoder_integrates_axis_side_turns():
+    a = Axis(2, "left", 0.1, 1.0)
+    a.integrate_encoder(2 * math.pi, 0.5)        # forward 1 turn/s for 0.5 s, mirrored axis
+    assert a.vel == pytest.approx(-1.0) and a.pos == pytest.approx(-0.5)
+
+
+def test_localisation_noise_is_seeded():
+    s = np.zeros((3, 5))
+    a = Localisation(3, 0.01, seed=4).measure(s)
+    b = Localisation(3, 0.01, seed=4).measure(s)
+    assert np.array_equal(a, b) and np.std(a[:, :2]) > 0
+    assert np.array_equal(Localisation(3, 0.0, 4).measure(s), s[:, :3])
+
+
+def test_pose_filter_tracks_a_quantised_straight_line():
+    f = PoseFilter(0.05)
+    dt, v = 0.01, 0.5
+    for k in range(500):
+        x = v * k * dt
+        f.predict(v, 0.0, dt if k else 0.0)
+        f.correct(round(x * 1000) / 1000, 0.0, 0.0)     # 1 mm fixes
+    assert abs(f.x - v * 499 * dt) < 2e-4
+
+
+def test_ffill():
+    a = np.array([np.nan, 1.0, np.nan, 3.0, np.nan])
+    assert _ffill(a, 9.0).tolist() == [9.0, 1.0, 1.0, 3.0, 3.0]
