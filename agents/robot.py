@@ -536,8 +536,8 @@ def run(args) -> int:
     sys.setswitchinterval(0.0005)         # zenoh callback threads give the GIL back fast
     clock = runtime.make_clock(args)
     team = runtime.team_name(scn, args.team)
-    bus = runtime.open_can(args.can_interface, args.id)
-    session = runtime.open_zenoh(args.connect, args.listen)
+    bus = runtime.open_can(args.can_interface, args.id, **runtime.can_options(args))
+    session = runtime.open_zenoh_from_args(args)
     robot = Robot(scn, args.id, clock, bus, session, team, args.out, phase=args.phase,
                   pose_gain=args.pose_gain, stop=stop)
     rc = 0

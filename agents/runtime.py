@@ -7,7 +7,12 @@ Common options of ``formation plant`` and ``formation robot`` (the launcher pass
     --epoch E          time.monotonic() reading shared by every process of a run
     --team NAME        Zenoh key chunk of this run (isolates concurrent runs)
     --connect EP       Zenoh endpoint to connect to (repeatable), tcp/127.0.0.1:<port>
+    --zenoh-mode M     peer (default) | client (no listener; every sample through the router)
+    --allow-remote     accept Zenoh endpoints off 127.0.0.1 (deployments, test namespaces)
     --can-interface I  python-can interface: auto | socketcan | formation_udp | virtual
+    --can-ifname IF, --can-local-address A, --can-ttl N
+                       the UDP fallback bus's interface / address / multicast TTL (default
+                       lo / 127.0.0.1 / 0: never leaves the host); ignored by SocketCAN
     --out DIR          where per-process files go (timing json, records)
 """
 from __future__ import annotations
@@ -36,8 +41,18 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
                     help="Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--listen", action="append", default=None,
                     help="Zenoh endpoint to listen on (default tcp/127.0.0.1:<ephemeral>)")
+    ap.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
+                    help="Zenoh session mode (default peer; client: no listener, connect to a router)")
+    ap.add_argument("--allow-remote", action="store_true",
+                    help="allow Zenoh endpoints that are not on 127.0.0.1 (real deployment)")
     ap.add_argument("--can-interface", default="auto",
                     help="python-can interface: auto | socketcan | formation_udp (default auto)")
+    ap.add_argument("--can-ifname", default=None,
+                    help="UDP fallback bus: network interface (default lo)")
+    ap.add_argument("--can-local-address", default=None,
+                    help="UDP fallback bus: this host's address on --can-ifname (default 127.0.0.1)")
+    ap.add_argument("--can-ttl", type=int, default=None,
+                    help="UDP fallback bus: multicast TTL (default 0 = this host only; 1 = one link)")
     ap.add_argument("--out", default=None, help="directory for timing.json and records")
 
 
@@ -54,9 +69,29 @@ def open_can(interface: str, robot_id: int, **kw):
     return open_bus(interface=interface, robot_id=robot_id, **kw)
 
 
-def open_zenoh(connect: list[str], listen: list[str] | None):
-    from protocol.zenoh_config import open_session, peer_config
-    return open_session(peer_config(connect=connect, listen=listen))
+def can_options(args) -> dict:
+    """Keywords for :func:`open_can` from --can-ifname/--can-local-address/--can-ttl (only the
+    ones given, so SocketCAN and the loopback defaults are untouched)."""
+    kw = {"ifname": getattr(args, "can_ifname", None),
+          "local_address": getattr(args, "can_local_address", None),
+          "ttl": getattr(args, "can_ttl", None)}
+    return {k: v for k, v in kw.items() if v is not None}
+
+
+def open_zenoh(connect: list[str], listen: list[str] | None, mode: str = "peer",
+               allow_remote: bool = False):
+    from protocol.zenoh_config import client_config, open_session, peer_config
+    if mode == "client":
+        if listen:
+            raise ValueError("--zenoh-mode client does not listen (drop --listen)")
+        return open_session(client_config(connect, allow_remote=allow_remote))
+    return open_session(peer_config(connect=connect, listen=listen, allow_remote=allow_remote))
+
+
+def open_zenoh_from_args(args):
+    """The process's Zenoh session from --connect/--listen/--zenoh-mode/--allow-remote."""
+    return open_zenoh(args.connect, args.listen, getattr(args, "zenoh_mode", "peer"),
+                      getattr(args, "allow_remote", False))
 
 
 def make_clock(args):
