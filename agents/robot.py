@@ -334,13 +334,15 @@ class Robot:
         stats.add(self.T, self.T, self.T)
         stats.summary()
         runtime.percentiles([1.0, 2.0])
+        self.publish_status(max(0.0, self.clock.now()))
+        import gc
+        gc.collect()
+        gc.freeze()                       # what exists now is never scanned again
 
     def run(self) -> None:
         import gc
         clock = self.clock
-        gc.collect()
-        gc.freeze()
-        gc.disable()                      # no collector pauses inside ticks
+        gc.disable()                      # no collector pauses inside ticks (collected in warm_up)
         self.loop = loop = FixedRateLoop(clock, self.T, t0=self.t0, phase=self.phase)
         loop.k = 0                        # a late first tick runs late, then skips
         self.mode = "run"
@@ -536,7 +538,7 @@ def run(args) -> int:
     sys.setswitchinterval(0.0005)         # zenoh callback threads give the GIL back fast
     clock = runtime.make_clock(args)
     team = runtime.team_name(scn, args.team)
-    bus = runtime.open_can(args.can_interface, args.id, **runtime.can_options(args))
+    bus = runtime.open_can(args.can_interface, args.id, args.can_prefix, **runtime.can_options(args))
     session = runtime.open_zenoh_from_args(args)
     robot = Robot(scn, args.id, clock, bus, session, team, args.out, phase=args.phase,
                   pose_gain=args.pose_gain, stop=stop)

@@ -53,6 +53,8 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
                     help="UDP fallback bus: this host's address on --can-ifname (default 127.0.0.1)")
     ap.add_argument("--can-ttl", type=int, default=None,
                     help="UDP fallback bus: multicast TTL (default 0 = this host only; 1 = one link)")
+    ap.add_argument("--can-prefix", default="",
+                    help="prefix of the loopback fallback channel names (<prefix>robot<N>)")
     ap.add_argument("--out", default=None, help="directory for timing.json and records")
 
 
@@ -62,11 +64,19 @@ def team_name(scn, team: str | None) -> str:
     return re.sub(r"[^A-Za-z0-9_\-]", "_", scn.name)[:64] or "formation"
 
 
-def open_can(interface: str, robot_id: int, **kw):
-    """The CAN bus of robot ``robot_id``: its own channel (socketcan vcan<r> when that
-    interface exists, else the loopback fallback channel robot<r>)."""
-    from protocol.bus import open_bus
-    return open_bus(interface=interface, robot_id=robot_id, **kw)
+def can_channel(interface: str, robot_id: int, prefix: str = "") -> tuple[str, str]:
+    """(interface, channel) of robot ``robot_id``'s own CAN bus.
+
+    SocketCAN ``vcan<r>`` when that interface exists (auto) or is asked for; otherwise the
+    loopback fallback channel ``<prefix>robot<r>``.  The launcher gives every run its own
+    prefix, so concurrent runs on one host never share a fallback channel."""
+    from protocol.bus import FALLBACK_INTERFACE, socketcan_available
+    if interface in ("auto", "socketcan"):
+        sc = f"vcan{robot_id}"
+        if interface == "socketcan" or socketcan_available(sc):
+            return "socketcan", sc
+        interface = FALLBACK_INTERFACE
+    return interface, f"{prefix}robot{robot_id}"
 
 
 def can_options(args) -> dict:
@@ -76,6 +86,13 @@ def can_options(args) -> dict:
           "local_address": getattr(args, "can_local_address", None),
           "ttl": getattr(args, "can_ttl", None)}
     return {k: v for k, v in kw.items() if v is not None}
+
+
+def open_can(interface: str, robot_id: int, prefix: str = "", **kw):
+    """The CAN bus of robot ``robot_id`` (see :func:`can_channel`)."""
+    from protocol.bus import open_bus
+    iface, channel = can_channel(interface, robot_id, prefix)
+    return open_bus(interface=iface, channel=channel, **kw)
 
 
 def open_zenoh(connect: list[str], listen: list[str] | None, mode: str = "peer",

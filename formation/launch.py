@@ -286,13 +286,13 @@ def finish(scn, out: Path, wall: float, figures: bool = True) -> dict | None:
 class CanLog:
     """Passive listener on each robot's channel writing candump .log files."""
 
-    def __init__(self, scn, interface: str, out: Path):
+    def __init__(self, scn, interface: str, out: Path, prefix: str = ""):
         import can
 
         from agents.runtime import open_can
         self.items = []
         for r in scn.robots:
-            bus = open_can(interface, r.id)
+            bus = open_can(interface, r.id, prefix)
             logger = can.Logger(str(out / f"can-robot{r.id}.log"))
             self.items.append((bus, logger, can.Notifier(bus, [logger], timeout=0.1)))
 
@@ -353,13 +353,14 @@ def _wants_router(scn, flag: bool) -> bool:
 def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
            can_interface: str = "auto", figures: bool = True, quiet: bool = False,
            extra_robot_args: list[str] | None = None) -> int:
-    from agents.runtime import team_name
+    from agents.runtime import can_channel, team_name
     from protocol import keys
     from protocol.messages import Status, Truth
     from protocol.zenoh_config import AliveWatcher, free_tcp_port, open_session, peer_config
     from .sim import SETTLE
 
     scn = load(scenario)
+    ids = [r.id for r in scn.robots]
     out.mkdir(parents=True, exist_ok=True)
     for stale in ("plant.npz", "trajectory.csv", "metrics.json", *(f"robot{r.id}.npz" for r in scn.robots)):
         try:
@@ -382,12 +383,14 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
     t_start = time.monotonic()
     progress = Progress(scn)
     rc = 0
+    can_prefix = f"f{os.getpid()}-"             # this run's own fallback CAN channels
     common = ["--speed", repr(float(speed)), "--epoch", repr(epoch), "--team", team,
-              "--out", str(out), "--can-interface", can_interface]
+              "--out", str(out), "--can-interface", can_interface, "--can-prefix", can_prefix]
 
     def write_processes():
         (out / "processes.json").write_text(json.dumps(
             {"scenario": scn.name, "team": team, "epoch": epoch, "speed": speed,
+             "can": {str(rid): "/".join(can_channel(can_interface, rid, can_prefix)) for rid in ids},
              "launcher_pid": os.getpid(), "processes": [c.info() for c in children]},
             indent=2) + "\n")
 
@@ -405,7 +408,7 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
         status_sub = session.declare_subscriber(keys.all_status_key(team),
                                                 lambda s: _on_status(s, progress))
         truth_sub = session.declare_subscriber(keys.truth_key(team), lambda s: _on_truth(s, progress))
-        canlog = CanLog(scn, can_interface, out)
+        canlog = CanLog(scn, can_interface, out, can_prefix)
         zc = ["--connect", endpoint]
         children.append(Child("plant", None, [py, "-m", "plant.process", scenario, *common, *zc],
                               out / "logs" / "plant.log"))

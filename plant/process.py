@@ -347,7 +347,8 @@ def run(args) -> int:
     buses = {}
     try:
         for r in scn.robots:
-            buses[r.id] = runtime.open_can(args.can_interface, r.id, **runtime.can_options(args))
+            buses[r.id] = runtime.open_can(args.can_interface, r.id, args.can_prefix,
+                                           **runtime.can_options(args))
         session = runtime.open_zenoh_from_args(args)
     except Exception as e:
         for b in buses.values():

@@ -23,6 +23,7 @@ from formation.scenario import load
 from stack_helpers import PY, ROOT, SPEED, formation_cmd, pid_alive
 
 STRICT = os.environ.get("FORMATION_STRICT_TIMING") == "1"
+CAN_PREFIX = f"t{os.getpid()}-"          # this test run's own fallback CAN channels
 
 
 def _simulate(scenario: str, out: Path) -> dict:
@@ -127,7 +128,8 @@ def _plant_and_robot(procs, tmp_path, speed=1.0):
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     epoch = repr(time.monotonic())
     team = f"solo-{os.getpid()}"
-    common = ["--speed", str(speed), "--epoch", epoch, "--team", team, "--out", str(tmp_path)]
+    common = ["--speed", str(speed), "--epoch", epoch, "--team", team, "--out", str(tmp_path),
+              "--can-prefix", CAN_PREFIX]
     plant = procs.start(formation_cmd("plant", scn, *common, "--listen", ep))
     plant.wait_line(lambda l: l.startswith("READY plant"), timeout=30)
     robot = procs.start(formation_cmd("robot", scn, "--id", 1, *common, "--connect", ep))
@@ -155,8 +157,8 @@ def _heartbeats(bus, node, pred, timeout):
 @pytest.mark.slow
 def test_watchdog_trips_when_the_robot_stalls_and_the_robot_rearms(procs, tmp_path):
     from protocol import can_codec as cc
-    from protocol.bus import open_bus
-    bus = open_bus("auto", robot_id=1)
+    from agents.runtime import open_can
+    bus = open_can("auto", 1, CAN_PREFIX)
     try:
         plant, robot = _plant_and_robot(procs, tmp_path)
         left, right = cc.axis_nodes(1)
@@ -183,8 +185,8 @@ def test_watchdog_trips_when_the_robot_stalls_and_the_robot_rearms(procs, tmp_pa
 @pytest.mark.slow
 def test_estop_faults_the_robot_which_leaves_its_axes_idle(procs, tmp_path):
     from protocol import can_codec as cc
-    from protocol.bus import open_bus
-    bus = open_bus("auto", robot_id=1)
+    from agents.runtime import open_can
+    bus = open_can("auto", 1, CAN_PREFIX)
     try:
         plant, robot = _plant_and_robot(procs, tmp_path)
         left, right = cc.axis_nodes(1)
