@@ -10,7 +10,7 @@ The simulator and the robot process call the same ``Agent.step``; only what feed
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from .kanayama import kanayama, tracking_error
 from .params import RobotParams
@@ -22,8 +22,7 @@ REST_SPEED = 0.02        # m/s and rad/s below which a robot counts as at rest
 SLOT_TOLERANCE = 0.1     # m, a follower this close to its slot (and at rest) is done
 
 
-@dataclass(frozen=True)
-class State:
+class State(NamedTuple):
     x: float
     y: float
     theta: float
@@ -31,8 +30,7 @@ class State:
     w: float = 0.0
 
 
-@dataclass(frozen=True)
-class Command:
+class Command(NamedTuple):
     tau_right: float
     tau_left: float
     ref: State
@@ -97,7 +95,7 @@ class Agent:
                 done = False
             else:
                 xr, yr, thr, vr, wr = self.planner.step(leader, obstacles, neighbours, dt)
-                sx, sy = self.planner.slot(leader)
+                sx, sy = self.planner.slot_xy
                 done = (abs(own.v) < REST_SPEED and abs(own.w) < REST_SPEED
                         and abs(leader.v) < REST_SPEED
                         and math.hypot(own.x - sx, own.y - sy) <= SLOT_TOLERANCE)

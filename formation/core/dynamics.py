@@ -51,9 +51,9 @@ class Disturbance:
         self.omega = 2 * math.pi / (period * rng.uniform(0.7, 1.3, size=(n, 2, 1))
                                     * np.array([1.0, 0.37]))
 
-    def __call__(self, t: float) -> np.ndarray:
+    def __call__(self, t: float) -> np.ndarray | float:
         if self.amplitude == 0.0:
-            return np.zeros(self.phase.shape[:2])
+            return 0.0
         s = np.sin(self.omega * t + self.phase)          # (n, 2 channels, 2 sinusoids)
         return self.amplitude * (0.6 * s[..., 0] + 0.4 * s[..., 1])
 
@@ -77,6 +77,7 @@ class Plant:
         self.disturbance = Disturbance(self.n, disturbance, disturbance_period, seed)
         self.substeps_per_s = substeps_per_s
         self.applied = np.zeros((self.n, 2))
+        self._grid: dict[float, tuple[int, float, np.ndarray]] = {}
 
     @classmethod
     def from_scenario(cls, scn) -> "Plant":
@@ -85,22 +86,28 @@ class Plant:
                    disturbance_period=scn.plant["disturbance_period"], seed=scn.seed,
                    substeps_per_s=scn.plant["physics_rate_hz"])
 
+    def _midpoints(self, dt: float) -> tuple[int, float, np.ndarray]:
+        cached = self._grid.get(dt)
+        if cached is None:
+            k = max(1, int(round(dt * self.substeps_per_s)))
+            h = dt / k
+            cached = self._grid[dt] = (k, h, (np.arange(k) + 0.5) * h)
+        return cached
+
     def step(self, tau, dt: float, t: float = 0.0) -> np.ndarray:
         lim = self.params.max_wheel_torque
-        tau = np.clip(np.asarray(tau, dtype=float).reshape(self.n, 2), -lim, lim)
+        tau = np.asarray(tau, dtype=float).reshape(self.n, 2)
+        tau = np.minimum(np.maximum(tau, -lim), lim)
         self.applied = tau
         acc = tau @ self.E.T + self.disturbance(t)       # (n, 2): v', w'  (eq. 47)
-        k = max(1, int(round(dt * self.substeps_per_s)))
-        h = dt / k
+        k, h, tm = self._midpoints(dt)                    # midpoints of k sub-intervals
         s = self.state
-        # midpoints of the k sub-intervals; v, w are linear in time, theta quadratic
-        tm = (np.arange(k) + 0.5) * h                     # (k,)
+        # v, w are linear in time over the step, theta quadratic: midpoint rule on x, y
         v_m = s[:, 3:4] + acc[:, 0:1] * tm                # (n, k)
-        th_m = s[:, 2:3] + s[:, 4:5] * tm + 0.5 * acc[:, 1:2] * tm * tm
-        s[:, 0] += h * np.sum(v_m * np.cos(th_m), axis=1)
-        s[:, 1] += h * np.sum(v_m * np.sin(th_m), axis=1)
-        s[:, 2] += s[:, 4] * dt + 0.5 * acc[:, 1] * dt * dt
-        s[:, 3] += acc[:, 0] * dt
-        s[:, 4] += acc[:, 1] * dt
+        th_m = s[:, 2:3] + s[:, 4:5] * tm + (0.5 * acc[:, 1:2]) * (tm * tm)
+        s[:, 0] += h * (v_m * np.cos(th_m)).sum(axis=1)
+        s[:, 1] += h * (v_m * np.sin(th_m)).sum(axis=1)
+        s[:, 2:5] += np.column_stack((s[:, 4] * dt + 0.5 * acc[:, 1] * dt * dt,
+                                      acc[:, 0] * dt, acc[:, 1] * dt))
         s[:, 2] = (s[:, 2] + math.pi) % (2 * math.pi) - math.pi
         return s

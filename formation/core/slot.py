@@ -50,27 +50,35 @@ class FollowerPlanner:
         self.x, self.y, self.theta = (float(v) for v in start)
         self.v = self.w = 0.0
         self.l, self.psi, self.d = separation, bearing, castor_offset
-        self.cfg = cfg
+        self.k_slot = cfg["k_slot"]
+        self.margin = cfg["safety_margin"]
+        self.max_speed = cfg["max_speed"]
+        self.max_turn_rate = cfg["max_turn_rate"]
+        self.max_accel = cfg["max_accel"]
         self.body = body_radius
         self.filtered = False        # the safety filter changed u on the last tick
+        self.slot_xy = slot_point(0.0, 0.0, 0.0, 0.0, 0.0)
 
-    def slot_turn_rate(self, leader) -> float:
-        """Rotation rate of the slot's velocity vector (feed-forward for the heading).
+    def slot_motion(self, leader) -> tuple[float, float, float, float, float]:
+        """Slot position (eq. 22), its velocity, and the rotation rate of that velocity.
 
-        From eq. (22) differentiated twice along the leader's motion, leader
-        accelerations neglected: p'' = v w h_perp - w^2 r_slot.
+        Velocity: eq. (22) differentiated along the leader's unicycle motion.  Rotation
+        rate (heading feed-forward): p'' = v w h_perp - w^2 r_slot, leader accelerations
+        neglected.
         """
-        vx, vy = slot_velocity(leader.theta, leader.v, leader.w, self.l, self.psi, self.d)
-        sp2 = vx * vx + vy * vy
-        if sp2 < 0.0025:
-            return 0.0
         th, v, w = leader.theta, leader.v, leader.w
+        ct, st = math.cos(th), math.sin(th)
         a = self.psi + th
-        rx = -self.d * math.cos(th) + self.l * math.cos(a)
-        ry = -self.d * math.sin(th) + self.l * math.sin(a)
-        ax = -v * w * math.sin(th) - w * w * rx
-        ay = v * w * math.cos(th) - w * w * ry
-        return (vx * ay - vy * ax) / sp2
+        rx = -self.d * ct + self.l * math.cos(a)      # slot offset from the leader
+        ry = -self.d * st + self.l * math.sin(a)
+        vx, vy = v * ct - w * ry, v * st + w * rx
+        sp2 = vx * vx + vy * vy
+        rate = 0.0
+        if sp2 >= 0.0025:
+            ax = -v * w * st - w * w * rx
+            ay = v * w * ct - w * w * ry
+            rate = (vx * ay - vy * ax) / sp2
+        return leader.x + rx, leader.y + ry, vx, vy, rate
 
     def slot(self, leader) -> tuple[float, float]:
         return slot_point(leader.x, leader.y, leader.theta, self.l, self.psi, self.d)
@@ -91,24 +99,24 @@ class FollowerPlanner:
             self.filtered = True
         return ux, uy
 
-    def desired_velocity(self, leader, obstacles, neighbours) -> tuple[float, float]:
-        c = self.cfg
-        sx, sy = self.slot(leader)
-        fvx, fvy = slot_velocity(leader.theta, leader.v, leader.w, self.l, self.psi, self.d)
-        ux = fvx + c["k_slot"] * (sx - self.x)
-        uy = fvy + c["k_slot"] * (sy - self.y)
+    def desired_velocity(self, motion, obstacles, neighbours) -> tuple[float, float]:
+        """u = slot velocity + k_slot (slot - reference), then the safety filter."""
+        sx, sy, fvx, fvy, _ = motion
+        x, y = self.x, self.y
+        ux = fvx + self.k_slot * (sx - x)
+        uy = fvy + self.k_slot * (sy - y)
         self.filtered = False
-        margin = c["safety_margin"]
-        reach_far = self.body + margin + SENSE_RANGE
+        margin, body = self.margin, self.body
+        far = body + margin + SENSE_RANGE
         centers, radii, vels = obstacles
         for (cx, cy), ro, (ovx, ovy) in zip(centers.tolist(), radii.tolist(), vels.tolist()):
-            if abs(cx - self.x) < ro + reach_far and abs(cy - self.y) < ro + reach_far:
-                ux, uy = self._barrier(ux, uy, cx, cy, ro + self.body + margin, ovx, ovy)
+            if abs(cx - x) < ro + far and abs(cy - y) < ro + far:
+                ux, uy = self._barrier(ux, uy, cx, cy, ro + body + margin, ovx, ovy)
         if neighbours is not None:
             pairs = neighbours.tolist() if hasattr(neighbours, "tolist") else neighbours
-            reach = 2 * self.body + margin
+            reach = 2 * body + margin
             for nx, ny in pairs:
-                if abs(nx - self.x) < reach + SENSE_RANGE and abs(ny - self.y) < reach + SENSE_RANGE:
+                if abs(nx - x) < reach + SENSE_RANGE and abs(ny - y) < reach + SENSE_RANGE:
                     ux, uy = self._barrier(ux, uy, nx, ny, reach, 0.0, 0.0)
         return ux, uy
 
@@ -117,9 +125,12 @@ class FollowerPlanner:
         return self._advance(0.0, 0.0, dt)
 
     def step(self, leader, obstacles, neighbours, dt: float):
-        """Advance the follower's reference by dt; returns (x, y, theta, v, w)."""
-        c = self.cfg
-        ux, uy = self.desired_velocity(leader, obstacles, neighbours)
+        """Advance the follower's reference by dt; returns (x, y, theta, v, w).
+
+        The slot of this tick is kept in ``self.slot_xy``."""
+        motion = self.slot_motion(leader)
+        self.slot_xy = motion[:2]
+        ux, uy = self.desired_velocity(motion, obstacles, neighbours)
         speed = math.hypot(ux, uy)
         ct, st = math.cos(self.theta), math.sin(self.theta)
         if speed > 1e-3:
@@ -128,11 +139,11 @@ class FollowerPlanner:
             # turn toward u no faster than the angular-acceleration limit can brake
             turn = math.copysign(min(K_THETA * abs(err), math.sqrt(1.6 * ANGULAR_ACCEL * abs(err))),
                                  err)
-            sx, sy = self.slot(leader)
             if math.cos(err) > 0.0:
                 v_des = ux * ct + uy * st                    # eq. (11), k_p = 1
-                w_des = self.slot_turn_rate(leader) + turn
-            elif math.hypot(sx - self.x, sy - self.y) < WAIT_RADIUS and not self.filtered:
+                w_des = motion[4] + turn
+            elif (math.hypot(motion[0] - self.x, motion[1] - self.y) < WAIT_RADIUS
+                  and not self.filtered):
                 v_des = w_des = 0.0                          # slot just behind: let it come
             else:                                            # turn toward u, then drive
                 v_des = 0.0
@@ -142,10 +153,10 @@ class FollowerPlanner:
         return self._advance(v_des, w_des, dt)
 
     def _advance(self, v_des: float, w_des: float, dt: float):
-        c = self.cfg
-        v_des = min(c["max_speed"], max(0.0, v_des))
-        w_des = min(c["max_turn_rate"], max(-c["max_turn_rate"], w_des))
-        dv = c["max_accel"] * dt
+        w_max = self.max_turn_rate
+        v_des = min(self.max_speed, max(0.0, v_des))
+        w_des = min(w_max, max(-w_max, w_des))
+        dv = self.max_accel * dt
         dw = ANGULAR_ACCEL * dt
         self.v += min(dv, max(-dv, v_des - self.v))
         self.w += min(dw, max(-dw, w_des - self.w))

@@ -146,8 +146,14 @@ def test_slot_velocity_is_derivative_of_eq22(th, v, w, l, psi):
     assert vy == pytest.approx((y1 - y0) / h, abs=1e-4)
 
 
-def test_slot_turn_rate_matches_circle():
+def test_slot_motion_matches_eq22_and_circle():
     # leader on a circle (v = 0.5, w = 0.1); a slot straight behind (psi = pi) turns at w too
     from formation.core.agent import State
-    f = FollowerPlanner((0, 0, 0), 1.0, math.pi, {}, 0.2)
-    assert f.slot_turn_rate(State(0.0, 0.0, 0.3, 0.5, 0.1)) == pytest.approx(0.1)
+    from formation.scenario import SECTIONS
+    cfg = {k: d for k, (_, d) in SECTIONS["follower"].items()}
+    f = FollowerPlanner((0, 0, 0), 1.0, math.pi, cfg, 0.2)
+    leader = State(0.2, -0.4, 0.3, 0.5, 0.1)
+    sx, sy, vx, vy, rate = f.slot_motion(leader)
+    assert rate == pytest.approx(0.1)
+    assert (sx, sy) == pytest.approx(slot_point(0.2, -0.4, 0.3, 1.0, math.pi))
+    assert (vx, vy) == pytest.approx(slot_velocity(0.3, 0.5, 0.1, 1.0, math.pi))
