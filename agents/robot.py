@@ -129,6 +129,10 @@ class Robot:
             "s1", "s2", "x_est", "y_est", "theta_est", "v_est", "w_est", "leader_age",
             "done", "mode")}
         self.leader_ages: list[float] = []
+        # benchmark figures: leader publish -> our receive, leader tick -> our torque frame
+        self.leader_rx_ages: list[float] = []
+        self.leader_e2e: list[float] = []
+        self.torque_sent = math.nan
         self.loop: FixedRateLoop | None = None
         self.exit_reason = "running"
 
@@ -141,6 +145,8 @@ class Robot:
             return
         if p.robot_id != self.rid:
             self.poses[p.robot_id] = p
+            if p.robot_id == self.leader_id and self.loop is not None:
+                self.leader_rx_ages.append(self.clock.to_wall(self.clock.now() - p.stamp))
 
     def _on_world(self, sample) -> None:
         try:
@@ -192,6 +198,7 @@ class Robot:
     def send_torque(self, tau_right: float, tau_left: float) -> None:
         self.send(cc.set_input_torque(self.right, cc.wheel_to_axis("right", tau_right)))
         self.send(cc.set_input_torque(self.left, cc.wheel_to_axis("left", tau_left)))
+        self.torque_sent = self.clock.now()
 
     def send_arm(self) -> None:
         for node in self.nodes:
@@ -437,6 +444,8 @@ class Robot:
             if k < self.n_rec:
                 rec["x_est"][k], rec["y_est"][k], rec["theta_est"][k] = own.x, own.y, own.theta
                 rec["v_est"][k], rec["w_est"][k] = own.v, own.w
+            if leader_id is not None and lp is not None and self.mode in ("run", "done"):
+                self.leader_e2e.append(clock.to_wall(self.torque_sent - lp.stamp))
             if k % can_status_every == 0:
                 self.send_can_status(self.mode == "done")
             if k % status_every == 0 or self.mode != last_mode:
@@ -472,6 +481,8 @@ class Robot:
             smp = self.loop.stats.samples()
             rec.update({f"loop_{k}": v for k, v in smp.items()})
         rec["leader_ages_ms"] = np.asarray(self.leader_ages) * 1e3
+        rec["leader_rx_ages_ms"] = np.asarray(self.leader_rx_ages) * 1e3
+        rec["leader_e2e_ms"] = np.asarray(self.leader_e2e) * 1e3
         runtime.atomic_save_npz(self.out / f"robot{self.rid}.npz", **rec)
         runtime.atomic_write_json(self.out / f"timing-robot{self.rid}.json", self.timing())
 
