@@ -37,3 +37,39 @@ def v_formation(n: int, separation: float = 1.0, duration: float = 60.0,
                       {"center": [25.0, -12.0], "radius": 1.0}] if obstacles else [],
     }
     return parse(data, f"<v-formation-{n}>")
+
+
+def to_toml(scn: Scenario) -> str:
+    """A scenario (e.g. from :func:`v_formation`) as a TOML document that
+    :func:`formation.scenario.load` reads back to an equal scenario (every section written
+    out in full; None values omitted, as absent keys)."""
+    def val(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ValueError(f"non-finite value {v!r}")
+            return repr(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+    def table(d: dict) -> list[str]:
+        return [f"{k} = {val(v)}" for k, v in d.items() if v is not None]
+
+    sections = {"scenario": {"name": scn.name, "duration": scn.duration, "seed": scn.seed},
+                "robot": scn.robot, "plant": scn.plant, "control": scn.control,
+                "planner": scn.planner, "follower": scn.follower,
+                **{k: v for k, v in scn.extra.items() if isinstance(v, dict)}}
+    lines: list[str] = []
+    for name, d in sections.items():
+        lines += [f"[{name}]", *table(d), ""]
+    arrays = {"robots": [vars(r) for r in scn.robots],
+              "obstacles": [vars(o) for o in scn.obstacles],
+              "outages": list(scn.extra.get("outages", ()))}
+    for name, items in arrays.items():
+        for it in items:
+            lines += [f"[[{name}]]", *table(dict(it)), ""]
+    return "\n".join(lines)
