@@ -23,13 +23,15 @@ Life cycle
    ``timing-robot<N>.json`` (loop statistics, leader-pose age, counters).
 
 A watchdog trip of an axis is re-armed (clear errors, closed loop) and counted; a stale
-localisation fix (E2E timeout) or a lost leader token holds the robot (zero torque)
-until they are back.
+localisation fix (E2E timeout) holds the robot (zero torque) until fixes are back; a
+follower whose leader's token is gone or whose leader pose is stale
+(formation.core.leader_estimate) runs the core's controlled stop and rejoins after.
 """
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -41,6 +43,7 @@ from agents.estimator import PoseFilter
 from agents.loop import FixedRateLoop
 from formation.core.agent import Agent, State
 from formation.core.dynamics import body_velocity
+from formation.core.leader_estimate import LeaderEstimate
 from formation.core.params import RobotParams
 from formation.scenario import ScenarioError, load
 from protocol import can_codec as cc
@@ -102,7 +105,8 @@ class Robot:
         self.last_predict_t: float | None = None
         self.counters = {"can_rx": 0, "can_tx": 0, "can_errors": 0, "pose_not_ok": 0,
                          "zenoh_errors": 0, "watchdog_rearms": 0, "hold_ticks": 0,
-                         "leader_missing": 0, "pose_timeouts": 0, "stale_fix_ticks": 0}
+                         "leader_missing": 0, "pose_timeouts": 0, "stale_fix_ticks": 0,
+                         "stale_encoder_ticks": 0}
 
         # --- Zenoh ---
         self.poses: dict[int, Pose] = {}
@@ -112,6 +116,7 @@ class Robot:
         self.pub_status = session.declare_publisher(keys.status_key(team, robot_id))
         self.sub_poses = session.declare_subscriber(keys.all_poses_key(team), self._on_pose)
         self.sub_world = session.declare_subscriber(keys.obstacles_key(team), self._on_world)
+        self.belief = LeaderEstimate(scn.follower["staleness_limit"], scn.follower["prediction"])
         self.leader_watch = (AliveWatcher(session, keys.alive_robot_key(team, self.leader_id))
                              if self.leader_id is not None else None)
         self.token = None
@@ -225,10 +230,13 @@ class Robot:
             om_r = cc.axis_to_wheel("right", self.enc_vel[self.right]) * TWO_PI
             om_l = cc.axis_to_wheel("left", self.enc_vel[self.left]) * TWO_PI
             v, w = body_velocity(om_r, om_l, self.params)
-            dt = 0.0 if self.last_predict_t is None else t - self.last_predict_t
-            self.filter.predict(v, w, dt)
-            self.last_predict_t = t
             self.enc_new[self.left] = self.enc_new[self.right] = False
+        else:                      # no fresh encoder estimates: dead-reckon at the last v, w
+            v, w = self.filter.v, self.filter.w
+            self.counters["stale_encoder_ticks"] += 1
+        dt = 0.0 if self.last_predict_t is None else t - self.last_predict_t
+        self.filter.predict(v, w, dt)
+        self.last_predict_t = t
         if self.fix_new and (tick_index is None or self.fix_counter == tick_index % 15
                              or not self.filter.initialised):
             self.filter.correct(*self.fix)
@@ -352,12 +360,14 @@ class Robot:
         gc.disable()                      # no collector pauses inside ticks (collected in warm_up)
         self.loop = loop = FixedRateLoop(clock, self.T, t0=self.t0, phase=self.phase)
         loop.k = 0                        # a late first tick runs late, then skips
+        self.last_predict_t = None        # scenario time from here on
         self.mode = "run"
         status_every = max(1, int(round(self.rate * clock.speed)))      # ~1 wall second
         can_status_every = max(1, int(round(self.rate / 10)))
         last_mode = self.mode
         T = self.T
         leader_id = self.leader_id
+        leader_key = keys.alive_robot_key(self.team, leader_id) if leader_id is not None else None
         rec = self.rec
         tick_base = int(round(self.t0 / T))
 
@@ -390,25 +400,19 @@ class Robot:
             leader = None
             if leader_id is not None:
                 lp = self.poses.get(leader_id)
-                if lp is None or not self.leader_watch.is_alive(
-                        keys.alive_robot_key(self.team, leader_id)):
-                    hold = hold or "leader lost"
-                    self.counters["leader_missing"] += 1
-                else:
+                if lp is not None:
                     age = now - lp.stamp
                     self.leader_ages.append(clock.to_wall(age))
                     if k < self.n_rec:
                         rec["leader_age"][k] = clock.to_wall(age)
-                    # the leader's fix is of its tick kl; bring it to our tick time t
+                    # the leader's pose is its estimate at its tick kl: feed the core's
+                    # leader estimate (seq order, prediction to our tick, staleness stop)
                     kl = math.floor((lp.stamp - self.t0) / T)
-                    dt = t - kl * T
-                    x, y, th, v, w = lp.state
-                    if 0.0 < dt < 5 * T:
-                        thm = th + 0.5 * w * dt
-                        x += v * dt * math.cos(thm)
-                        y += v * dt * math.sin(thm)
-                        th += w * dt
-                    leader = State(x, y, th, v, w)
+                    self.belief.receive(lp.seq, kl * T, State(*lp.state))
+                if self.leader_watch.is_alive(leader_key):
+                    leader = self.belief.estimate(t)
+                if leader is None:
+                    self.counters["leader_missing"] += 1
             if hold is not None:
                 self.counters["hold_ticks"] += 1
                 self.mode, self.reason = "hold", hold
@@ -430,7 +434,7 @@ class Robot:
                 cmd = self.agent.step(t, own, leader, obstacles, neighbours)
                 self.send_torque(cmd.tau_right, cmd.tau_left)
                 self.mode = "done" if cmd.done else "run"
-                self.reason = ""
+                self.reason = "" if leader_id is None or leader is not None else "leader lost/stale"
                 self.publish_pose(now, own)
                 if k < self.n_rec:
                     r = cmd.ref
@@ -546,6 +550,7 @@ def run(args) -> int:
     if not args.speed > 0 or not 0.0 <= args.phase < 1.0 or not 0.0 < args.pose_gain <= 1.0:
         raise UsageError("--speed must be > 0, --phase in [0, 1), --pose-gain in (0, 1]")
     stop = runtime.StopFlag().install()
+    runtime.set_realtime(args.rt_priority, prog)
     sys.setswitchinterval(0.0005)         # zenoh callback threads give the GIL back fast
     clock = runtime.make_clock(args)
     team = runtime.team_name(scn, args.team)
@@ -557,7 +562,12 @@ def run(args) -> int:
     try:
         robot.warm_up()
         if robot.arm_and_wait_start():
-            robot.run()
+            if os.environ.get("FORMATION_PROFILE"):         # developer aid: cProfile the loop
+                import cProfile
+                cProfile.runctx("robot.run()", globals(), {"robot": robot},
+                                f"{os.environ['FORMATION_PROFILE']}.robot{args.id}")
+            else:
+                robot.run()
         if robot.exit_reason == "fault":
             runtime.log(prog, f"fault: {robot.reason}")
             rc = 1

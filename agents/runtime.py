@@ -55,6 +55,8 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
                     help="UDP fallback bus: multicast TTL (default 0 = this host only; 1 = one link)")
     ap.add_argument("--can-prefix", default="",
                     help="prefix of the loopback fallback channel names (<prefix>robot<N>)")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="SCHED_FIFO priority 1..99 for this process (0 = normal scheduling)")
     ap.add_argument("--out", default=None, help="directory for timing.json and records")
 
 
@@ -109,6 +111,21 @@ def open_zenoh_from_args(args):
     """The process's Zenoh session from --connect/--listen/--zenoh-mode/--allow-remote."""
     return open_zenoh(args.connect, args.listen, getattr(args, "zenoh_mode", "peer"),
                       getattr(args, "allow_remote", False))
+
+
+def set_realtime(priority: int, prog: str) -> bool:
+    """SCHED_FIFO at ``priority`` (1..99) for this process and the threads it creates
+    afterwards (call before opening Zenoh so its threads inherit it); 0 = leave as is.
+    Falls back to normal scheduling with one line on stderr when not permitted.
+    The kernel's RT throttling (sched_rt_runtime_us) still leaves CPU to everyone else."""
+    if priority <= 0:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        return True
+    except (AttributeError, PermissionError, OSError) as e:
+        log(prog, f"real-time scheduling not available ({e}); running SCHED_OTHER")
+        return False
 
 
 def make_clock(args):

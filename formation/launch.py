@@ -46,6 +46,8 @@ from .scenario import ScenarioError, load
 STOP_WAITS = (1.5, 1.0, 1.0)     # s after SIGINT, SIGTERM, SIGKILL
 READY_TIMEOUT = 60.0             # wall s for every token to appear
 LOG_TAIL = 15
+RT_PLANT = 30                    # SCHED_FIFO priorities (the plant is the "hardware")
+RT_ROBOT = 20
 
 
 # --- child processes ------------------------------------------------------------------------
@@ -352,7 +354,7 @@ def _wants_router(scn, flag: bool) -> bool:
 
 def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
            can_interface: str = "auto", figures: bool = True, quiet: bool = False,
-           extra_robot_args: list[str] | None = None) -> int:
+           extra_robot_args: list[str] | None = None, realtime: bool = True) -> int:
     from agents.runtime import can_channel, team_name
     from protocol import keys
     from protocol.messages import Status, Truth
@@ -410,11 +412,15 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
         truth_sub = session.declare_subscriber(keys.truth_key(team), lambda s: _on_truth(s, progress))
         canlog = CanLog(scn, can_interface, out, can_prefix)
         zc = ["--connect", endpoint]
-        children.append(Child("plant", None, [py, "-m", "plant.process", scenario, *common, *zc],
+        rt_plant = ["--rt-priority", str(RT_PLANT)] if realtime else []
+        rt_robot = ["--rt-priority", str(RT_ROBOT)] if realtime else []
+        children.append(Child("plant", None, [py, "-m", "plant.process", scenario, *common, *zc,
+                                              *rt_plant],
                               out / "logs" / "plant.log"))
         for r in scn.robots:
             children.append(Child("robot", r.id, [py, "-m", "agents.robot", scenario, "--id", str(r.id),
-                                                  *common, *zc, *(extra_robot_args or [])],
+                                                  *common, *zc, *rt_robot,
+                                                  *(extra_robot_args or [])],
                                   out / "logs" / f"robot{r.id}.log"))
         write_processes()
         if not quiet:
@@ -568,6 +574,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--router", action="store_true", help="run a Zenoh router process as the hub")
     p.add_argument("--can-interface", default="auto",
                    help="auto (socketcan vcan<N> if present, else loopback UDP) | socketcan | formation_udp")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="do not ask for SCHED_FIFO for the plant and robot processes")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress line, no summary")
 
@@ -579,7 +587,8 @@ def run(args) -> int:
     scn = load(args.scenario)
     out = Path(args.out) if args.out else Path("results") / f"{scn.name}-launch"
     return launch(args.scenario, out, speed=args.speed, router=args.router,
-                  can_interface=args.can_interface, figures=not args.no_figures, quiet=args.quiet)
+                  can_interface=args.can_interface, figures=not args.no_figures, quiet=args.quiet,
+                  realtime=not args.no_realtime)
 
 
 def register_cli(sub) -> None:

@@ -342,6 +342,7 @@ def run(args) -> int:
     if not args.speed > 0:
         raise UsageError("--speed must be > 0")
     stop = runtime.StopFlag().install()
+    runtime.set_realtime(args.rt_priority, "plant")
     clock = runtime.make_clock(args)
     team = runtime.team_name(scn, args.team)
     buses = {}
