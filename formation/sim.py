@@ -20,9 +20,11 @@ from .core.leader_estimate import LeaderEstimate
 from .core.link import Link, LinkSpec
 from .core.slot import SENSE_RANGE
 from .core.world import Obstacles
-from .report import FLOAT_COLUMNS, rows_from_grid
+from .report import rows_from_grid
 
 SETTLE = 1.0    # s every robot must stay done before the run ends early
+CMD_FIELDS = ("tau_right", "tau_left", "x_ref", "y_ref", "theta_ref", "s1", "s2")
+STATE_FIELDS = ("x", "y", "theta", "v", "w")          # the plant's state columns
 
 
 def _neighbours(xy: np.ndarray, pts: list, reach: float) -> list[list]:
@@ -32,7 +34,11 @@ def _neighbours(xy: np.ndarray, pts: list, reach: float) -> list[list]:
         return [pts[:i] + pts[i + 1:] for i in range(n)]
     close = np.abs(xy[:, None, :] - xy[None, :, :]).max(axis=2) < reach
     np.fill_diagonal(close, False)
-    return [[pts[j] for j in np.flatnonzero(row).tolist()] for row in close]
+    out: list[list] = [[] for _ in range(n)]
+    rows, cols = np.nonzero(close)
+    for i, j in zip(rows.tolist(), cols.tolist()):
+        out[i].append(pts[j])
+    return out
 
 
 @dataclass
@@ -55,8 +61,8 @@ def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
     plant = Plant.from_scenario(scn)
     world = Obstacles.from_scenario(scn)
     n = len(ids)
-    rec = {c: np.zeros((n_ticks, n)) for c in FLOAT_COLUMNS}
-    tau = np.zeros((n, 2))
+    cmd_rec = np.zeros((n_ticks, n, len(CMD_FIELDS)))
+    state_rec = np.zeros((n_ticks, n, len(STATE_FIELDS)))
     # neighbours a follower's safety filter may need to look at (Chebyshev pre-filter)
     near_range = 2 * scn.robot["body_radius"] + scn.follower["safety_margin"] + SENSE_RANGE + 0.5
     # every follower hears its leader's pose through an impaired link (ideal by default)
@@ -79,6 +85,7 @@ def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
         rows = s.tolist()
         states = [State(*row) for row in rows]
         neighbours = _neighbours(s[:, :2], [r[:2] for r in rows], near_range)
+        out = [None] * n
         all_done = True
         for i, spec, li in order:
             leader = states[li] if li is not None else None
@@ -89,20 +96,18 @@ def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
                     belief.receive(seq, stamp, sample)
                 leader = belief.estimate(t)
             cmd = agents[spec.id].step(t, states[i], leader, obstacles, neighbours[i])
-            tau[i, 0], tau[i, 1] = cmd.tau_right, cmd.tau_left
             ref = cmd.ref
-            rec["x_ref"][k, i], rec["y_ref"][k, i], rec["theta_ref"][k, i] = ref.x, ref.y, ref.theta
-            rec["s1"][k, i], rec["s2"][k, i] = cmd.s1, cmd.s2
+            out[i] = (cmd.tau_right, cmd.tau_left, ref.x, ref.y, ref.theta, cmd.s1, cmd.s2)
             all_done &= cmd.done
-        rec["x"][k], rec["y"][k], rec["theta"][k] = s[:, 0], s[:, 1], s[:, 2]
-        rec["v"][k], rec["w"][k] = s[:, 3], s[:, 4]
-        rec["tau_right"][k], rec["tau_left"][k] = tau[:, 0], tau[:, 1]
+        cmd_rec[k] = out
+        state_rec[k] = s
         if all_done:
             settled_since = t if settled_since is None else settled_since
             if t - settled_since >= SETTLE:
                 break
         else:
             settled_since = None
+        tau = cmd_rec[k, :, :2]
         plant.step(tau, dt, t)
         if progress and (k & 255) == 0:
             now = time.perf_counter()
@@ -115,5 +120,7 @@ def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
         print("\r" + " " * 40 + "\r", end="", file=sys.stderr, flush=True)
     ticks = k + 1
     times = np.arange(ticks) * dt
-    cols = rows_from_grid(times, ids, {c: a[:ticks] for c, a in rec.items()})
+    fields = {c: cmd_rec[:ticks, :, j] for j, c in enumerate(CMD_FIELDS)}
+    fields.update({c: state_rec[:ticks, :, j] for j, c in enumerate(STATE_FIELDS)})
+    cols = rows_from_grid(times, ids, fields)
     return Result(cols=cols, wall_time=wall, sim_time=float(times[-1]), ticks=ticks)

@@ -38,6 +38,9 @@ def body_velocity(omega_right, omega_left, p: RobotParams):
     return r * (omega_right + omega_left) / 2.0, r * (omega_right - omega_left) / (2.0 * big_r)
 
 
+SCALAR_MAX_ROBOTS = 8   # up to this many robots the plant integrates in plain Python
+
+
 class Disturbance:
     """Bounded additive disturbance delta(t) on (v', w') (eq. 46): |delta_i| <= amplitude.
 
@@ -100,14 +103,44 @@ class Plant:
         tau = np.minimum(np.maximum(tau, -lim), lim)
         self.applied = tau
         acc = tau @ self.E.T + self.disturbance(t)       # (n, 2): v', w'  (eq. 47)
-        k, h, tm = self._midpoints(dt)                    # midpoints of k sub-intervals
+        if self.n <= SCALAR_MAX_ROBOTS:
+            self._integrate_scalar(acc.tolist(), dt)
+        else:
+            self._integrate_vector(acc, dt)
+        return self.state
+
+    def _integrate_vector(self, acc: np.ndarray, dt: float) -> None:
+        """Numpy over robots: v, w linear in time over the step, theta quadratic; the
+        midpoint rule on the k sub-intervals for x, y."""
+        k, h, tm = self._midpoints(dt)
         s = self.state
-        # v, w are linear in time over the step, theta quadratic: midpoint rule on x, y
         v_m = s[:, 3:4] + acc[:, 0:1] * tm                # (n, k)
         th_m = s[:, 2:3] + s[:, 4:5] * tm + (0.5 * acc[:, 1:2]) * (tm * tm)
         s[:, 0] += h * (v_m * np.cos(th_m)).sum(axis=1)
         s[:, 1] += h * (v_m * np.sin(th_m)).sum(axis=1)
-        s[:, 2:5] += np.column_stack((s[:, 4] * dt + 0.5 * acc[:, 1] * dt * dt,
-                                      acc[:, 0] * dt, acc[:, 1] * dt))
+        s[:, 2] += s[:, 4] * dt + 0.5 * acc[:, 1] * dt * dt
+        s[:, 3] += acc[:, 0] * dt
+        s[:, 4] += acc[:, 1] * dt
         s[:, 2] = (s[:, 2] + math.pi) % (2 * math.pi) - math.pi
-        return s
+
+    def _integrate_scalar(self, acc: list, dt: float) -> None:
+        """The same integration as ``_integrate_vector``, robot by robot in plain
+        Python: faster than numpy's per-call overhead for a handful of robots."""
+        k, h, tm = self._midpoints(dt)
+        tms = tm.tolist()
+        rows = self.state.tolist()
+        cos, sin = math.cos, math.sin
+        for row, (a, al) in zip(rows, acc):
+            x, y, th, v, w = row
+            sx = sy = 0.0
+            for t in tms:
+                vm = v + a * t
+                thm = th + w * t + 0.5 * al * t * t
+                sx += vm * cos(thm)
+                sy += vm * sin(thm)
+            row[0] = x + h * sx
+            row[1] = y + h * sy
+            row[2] = (th + w * dt + 0.5 * al * dt * dt + math.pi) % (2 * math.pi) - math.pi
+            row[3] = v + a * dt
+            row[4] = w + al * dt
+        self.state[:] = rows

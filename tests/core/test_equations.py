@@ -157,3 +157,23 @@ def test_slot_motion_matches_eq22_and_circle():
     assert rate == pytest.approx(0.1)
     assert (sx, sy) == pytest.approx(slot_point(0.2, -0.4, 0.3, 1.0, math.pi))
     assert (vx, vy) == pytest.approx(slot_velocity(0.3, 0.5, 0.1, 1.0, math.pi))
+
+
+def test_plant_scalar_and_vector_paths_agree():
+    """The plain-Python path (few robots) and the numpy path integrate identically."""
+    import formation.core.dynamics as dyn
+    rng = np.random.default_rng(3)
+    starts = rng.uniform(-5, 5, size=(6, 3))
+    a = Plant(P, starts, disturbance=0.3, seed=1)
+    b = Plant(P, starts, disturbance=0.3, seed=1)
+    old = dyn.SCALAR_MAX_ROBOTS
+    try:
+        for k in range(300):
+            tau = rng.uniform(-1.2, 1.2, size=(6, 2))
+            dyn.SCALAR_MAX_ROBOTS = 8
+            a.step(tau, 0.01, k * 0.01)
+            dyn.SCALAR_MAX_ROBOTS = 0
+            b.step(tau, 0.01, k * 0.01)
+    finally:
+        dyn.SCALAR_MAX_ROBOTS = old
+    assert np.allclose(a.state, b.state, atol=1e-9)
