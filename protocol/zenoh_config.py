@@ -417,22 +417,28 @@ def acl_dict(team: str, robot_ids: Iterable[int], *, plant: bool = True,
 
 
 def secure_router_dict(listen: Sequence[str], tls: TlsFiles, team: str, robot_ids: Iterable[int],
-                       **acl_kw) -> dict:
-    """Router of the secure profile: tls/ only, client certificates required, ACL on."""
+                       *, allow_remote: bool = False, **acl_kw) -> dict:
+    """Router of the secure profile: tls/ only, client certificates required, ACL on.
+    ``allow_remote=True`` for a router listening on a real (non-loopback) address."""
     if not tls.mtls or tls.cert is None:
         raise ValueError("the secure router needs mTLS and its own certificate")
     return config_dict(mode="router", listen=listen, tls=tls, gossip=False, adminspace=True,
-                       access_control=acl_dict(team, robot_ids, **acl_kw))
+                       access_control=acl_dict(team, robot_ids, **acl_kw),
+                       allow_remote=allow_remote)
 
 
 def secure_router_config(listen: Sequence[str], tls: TlsFiles, team: str,
-                         robot_ids: Iterable[int], **acl_kw) -> zenoh.Config:
-    return zenoh.Config.from_json5(json.dumps(secure_router_dict(listen, tls, team, robot_ids,
-                                                                 **acl_kw)))
+                         robot_ids: Iterable[int], *, allow_remote: bool = False,
+                         **acl_kw) -> zenoh.Config:
+    return zenoh.Config.from_json5(json.dumps(secure_router_dict(
+        listen, tls, team, robot_ids, allow_remote=allow_remote, **acl_kw)))
 
 
-def secure_client_config(routers: Sequence[str], tls: TlsFiles) -> zenoh.Config:
-    """A robot / plant / observer session of the secure profile (client of the router)."""
+def secure_client_config(routers: Sequence[str], tls: TlsFiles, *,
+                         allow_remote: bool = False) -> zenoh.Config:
+    """A robot / plant / observer session of the secure profile (client of the router);
+    ``allow_remote=True`` to reach a router on a real (non-loopback) address."""
     if not tls.mtls or tls.cert is None:
         raise ValueError("a secure client needs mTLS and its own certificate")
-    return session_config(mode="client", listen=[], connect=routers, tls=tls, gossip=False)
+    return session_config(mode="client", listen=[], connect=routers, tls=tls, gossip=False,
+                          allow_remote=allow_remote)
