@@ -138,6 +138,8 @@ class Robot:
         self.leader_rx_ages: list[float] = []
         self.leader_e2e: list[float] = []
         self.torque_sent = math.nan
+        self.pose_puts: list[tuple[int, float]] = []      # (seq, clock) of our pose puts
+        self.leader_rx: list[tuple[int, float]] = []      # (seq, clock) our leader's poses arrived
         self.loop: FixedRateLoop | None = None
         self.exit_reason = "running"
 
@@ -151,7 +153,9 @@ class Robot:
         if p.robot_id != self.rid:
             self.poses[p.robot_id] = p
             if p.robot_id == self.leader_id and self.loop is not None:
-                self.leader_rx_ages.append(self.clock.to_wall(self.clock.now() - p.stamp))
+                now = self.clock.now()
+                self.leader_rx_ages.append(self.clock.to_wall(now - p.stamp))
+                self.leader_rx.append((p.seq, now))
 
     def _on_world(self, sample) -> None:
         try:
@@ -248,6 +252,8 @@ class Robot:
 
     def publish_pose(self, now: float, own: State) -> None:
         self.seq += 1
+        if self.loop is not None:
+            self.pose_puts.append((self.seq, self.clock.now()))
         try:
             self.pub_pose.put(Pose(self.rid, self.seq, now, own.x, own.y, own.theta,
                                    own.v, own.w, self.mode).encode())
@@ -487,6 +493,8 @@ class Robot:
         rec["leader_ages_ms"] = np.asarray(self.leader_ages) * 1e3
         rec["leader_rx_ages_ms"] = np.asarray(self.leader_rx_ages) * 1e3
         rec["leader_e2e_ms"] = np.asarray(self.leader_e2e) * 1e3
+        rec["pose_puts"] = np.asarray(list(self.pose_puts), dtype=float).reshape(-1, 2)
+        rec["leader_rx"] = np.asarray(list(self.leader_rx), dtype=float).reshape(-1, 2)
         runtime.atomic_save_npz(self.out / f"robot{self.rid}.npz", **rec)
         runtime.atomic_write_json(self.out / f"timing-robot{self.rid}.json", self.timing())
 
