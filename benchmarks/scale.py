@@ -1,0 +1,222 @@
+"""Scale: how many robots (plant + N robot processes at 100 Hz) this machine runs.
+
+    python -m benchmarks.scale [--sizes 3,6,10,15,20,25] [--duration 60] [--out DIR]
+
+For each N (upward, stopping at the first failure) the V formation
+``formation.generate.v_formation(N)`` is written as TOML and run with
+``formation launch SCENARIO --out DIR --no-figures`` (real time).  While it runs, every
+second, the CPU time of each process (``/proc/<pid>/stat`` utime + stime of the pids in
+``processes.json``) is sampled; CPU per process = its CPU seconds over the wall seconds of
+the run phase (from the launcher's "ready" line to the last sample).
+
+A size passes when the launch exits 0, every robot ran at least 95 % of its ticks, the
+robots' loops had zero overruns in total, and the followers' leader-pose age p99
+(pooled, see benchmarks.pose_age) is under the limit (10 ms) -- the age used is named by
+``--age`` (``pub_rx``: the leader's put -> the follower's receive, default; ``tick_rx``:
+the leader's tick -> receive; ``use``: the leader's tick -> the follower tick that uses it;
+``e2e``: the leader's tick -> the follower's torque frame).  All four are recorded, and the
+largest N under each of them is reported too.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from benchmarks.pose_age import stack_ages
+from formation.generate import to_toml, v_formation
+
+ROOT = Path(__file__).resolve().parents[1]
+AGE_LIMIT_MS = 10.0
+AGES = ("pub_rx", "tick_rx", "use", "e2e")
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_seconds(pid: int) -> float | None:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            rest = f.read().rsplit(")", 1)[1].split()
+        return (int(rest[11]) + int(rest[12])) / CLK_TCK      # utime, stime (fields 14, 15)
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: str = "pub_rx",
+             scn=None) -> dict:
+    scn = scn or v_formation(n, duration=duration)
+    if rate_hz != scn.control["rate_hz"]:
+        import dataclasses
+        scn = dataclasses.replace(scn, control={**scn.control, "rate_hz": rate_hz})
+    out.mkdir(parents=True, exist_ok=True)
+    toml = out / f"{scn.name}.toml"
+    toml.write_text(to_toml(scn))
+    cmd = [sys.executable, "-m", "formation.cli", "launch", str(toml), "--out", str(out), "--no-figures"]
+    t_start = time.monotonic()
+    launcher = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    ready = threading.Event()
+    err_lines: list[str] = []
+
+    def read_err():
+        for line in launcher.stderr:
+            err_lines.append(line.rstrip())
+            if "ready after" in line:
+                ready.set()
+
+    reader = threading.Thread(target=read_err, daemon=True)
+    reader.start()
+    pids: dict[str, int] = {}
+    first: dict[str, tuple[float, float]] = {}
+    last: dict[str, tuple[float, float]] = {}
+    t_ready = None
+    timeout = duration + 120.0
+    try:
+        while True:
+            try:
+                launcher.wait(timeout=1.0)          # the sampling period; returns at exit
+                break
+            except subprocess.TimeoutExpired:
+                pass
+            if time.monotonic() - t_start > timeout:
+                raise RuntimeError(f"launch of {n} robots did not end within {timeout:.0f} s")
+            if not pids:
+                try:
+                    procs = json.loads((out / "processes.json").read_text())["processes"]
+                    if len(procs) == n + 1:
+                        pids = {(p["role"] if p["robot"] is None else f"robot{p['robot']}"): p["pid"]
+                                for p in procs}
+                except (OSError, ValueError, KeyError):
+                    pass
+            if not ready.is_set():
+                continue
+            now = time.monotonic()
+            if t_ready is None:
+                t_ready = now
+            for name, pid in pids.items():
+                c = _cpu_seconds(pid)
+                if c is None:
+                    continue
+                if now - t_ready >= 2.0 and name not in first:   # past the start transient
+                    first[name] = (now, c)
+                last[name] = (now, c)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+        stdout = launcher.stdout.read() if launcher.stdout else ""
+        reader.join(timeout=5.0)
+    rc = launcher.returncode
+    cpu = {}
+    for name, (t1, c1) in first.items():
+        t2, c2 = last[name]
+        if t2 - t1 > 1.0:
+            cpu[name] = (c2 - c1) / (t2 - t1)
+    robots_cpu = [v for k, v in cpu.items() if k.startswith("robot")]
+    metrics = {}
+    try:
+        metrics = json.loads((out / "metrics.json").read_text())
+    except (OSError, ValueError):
+        pass
+    ext = metrics.get("launch", {})
+    ticks = [v.get("ticks") or 0 for v in ext.get("robots", {}).values()]
+    expect = duration * rate_hz
+    ages = stack_ages(out, scn)
+    overruns = ext.get("overruns_total")
+    age_p99 = ages[age]["p99"]
+    age_ok = {k: (n == 1) or (ages[k]["p99"] is not None and ages[k]["p99"] < AGE_LIMIT_MS)
+              for k in AGES}
+    checks = {
+        "exit_0": rc == 0,
+        "all_robots_reported": len(ticks) == n,
+        "ticks_ge_95pct": bool(ticks) and min(ticks) >= 0.95 * expect,
+        "zero_overruns": overruns == 0,
+        f"pose_age_{age}_p99_lt_{AGE_LIMIT_MS:g}ms": age_ok[age],
+    }
+    plant = ext.get("plant") or {}
+    return {
+        "robots": n, "rate_hz": rate_hz, "duration_s": duration, "exit": rc,
+        "passed": all(checks.values()), "checks": checks,
+        "overruns_total": overruns, "min_ticks": min(ticks) if ticks else 0, "expected_ticks": expect,
+        "overruns_per_robot": {k: v.get("overruns") for k, v in ext.get("robots", {}).items()},
+        "jitter_p99_ms_max": max(((v.get("jitter_ms") or {}).get("p99") or 0.0)
+                                 for v in ext.get("robots", {}).values()) if ext.get("robots") else None,
+        "exec_p99_ms_max": max(((v.get("exec_ms") or {}).get("p99") or 0.0)
+                               for v in ext.get("robots", {}).values()) if ext.get("robots") else None,
+        "pose_age_ms": {k: ages[k] for k in AGES},
+        "age_p99_ok": age_ok,
+        "passed_without_age": all(v for k, v in checks.items() if not k.startswith("pose_age")),
+        "pose_age_per_follower": ages["per_follower"],
+        "cpu_per_robot_mean": sum(robots_cpu) / len(robots_cpu) if robots_cpu else None,
+        "cpu_per_robot_max": max(robots_cpu) if robots_cpu else None,
+        "cpu_plant": cpu.get("plant"), "cpu_total": sum(cpu.values()) if cpu else None,
+        "plant_counters": plant.get("counters"),
+        "plant_sensor_latency_ms": plant.get("sensor_latency_ms"),
+        "load_avg_1min_after": os.getloadavg()[0],
+        "wall_s": time.monotonic() - t_start,
+        "launcher_tail": (err_lines + stdout.splitlines())[-12:] if rc != 0 else [],
+        "out": str(out),
+    }
+
+
+def search(sizes=(3, 6, 10, 15, 20, 25), duration: float = 60.0, out: Path | None = None,
+           age: str = "pub_rx", log=print) -> dict:
+    base = Path(out) if out else Path(tempfile.mkdtemp(prefix="bench-scale-"))
+    rows = []
+    for n in sizes:
+        r = run_size(n, duration, base / f"n{n}", age=age)
+        rows.append(r)
+        if log:
+            log(row_line(r))
+        if not r["passed"]:
+            break
+    passed = [r["robots"] for r in rows if r["passed"]]
+
+    def upto(ok):                    # largest N before the first size failing ``ok``
+        best = 0
+        for r in rows:
+            if not ok(r):
+                break
+            best = r["robots"]
+        return best
+    by_age = {k: upto(lambda r, k=k: r["passed_without_age"] and r["age_p99_ok"][k]) for k in AGES}
+    return {"age_criterion": age, "age_limit_ms": AGE_LIMIT_MS, "sizes": rows,
+            "max_robots_by_age_criterion": by_age,
+            "max_robots_without_age_criterion": upto(lambda r: r["passed_without_age"]),
+            "max_robots": max(passed) if passed else 0,
+            "first_failure": next((r["robots"] for r in rows if not r["passed"]), None)}
+
+
+def _f(x, fmt="{:.2f}"):
+    return "-" if x is None else fmt.format(x)
+
+
+def row_line(r: dict) -> str:
+    a = r["pose_age_ms"]
+    failed = [k for k, v in r["checks"].items() if not v]
+    return (f"N={r['robots']:>3}  {'pass' if r['passed'] else 'FAIL'}  overruns {r['overruns_total']}  "
+            f"age p99 pub_rx/tick_rx/use/e2e {'/'.join(_f(a[k]['p99']) for k in AGES)} ms  "
+            f"cpu/robot {_f(r['cpu_per_robot_mean'], '{:.1%}')}  plant {_f(r['cpu_plant'], '{:.1%}')}  "
+            f"total {_f(r['cpu_total'], '{:.0%}')}" + (f"  failed: {', '.join(failed)}" if failed else ""))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.scale", description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="3,6,10,15,20,25")
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--age", choices=AGES, default="pub_rx")
+    ap.add_argument("--out", help="directory for the launch runs (default: a temporary directory)")
+    a = ap.parse_args(argv)
+    res = search(tuple(int(s) for s in a.sizes.split(",")), a.duration,
+                 Path(a.out) if a.out else None, a.age)
+    print(f"largest passing N: {res['max_robots']}"
+          + (f" (first failure at N={res['first_failure']})" if res["first_failure"] else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
