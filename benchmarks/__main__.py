@@ -20,6 +20,9 @@ codec and bus         cantools encode+decode per frame; fallback      hand-packe
                       bus loss-free rate; CAN bus load                one robot's frames/s
 ====================  =============================================  ==========================
 
+The loop-timing and raw-Zenoh processes run at the scheduling policy ``formation launch``
+gives the robots (SCHED_FIFO at formation.launch.RT_ROBOT where permitted).
+
 Order: codec/bus, simulator, loop timing (two rates back to back, robot and bare loop
 concurrently), raw Zenoh baseline, then the scale search (its first size is the pose-age
 run).  Prints one summary table and writes ``benchmarks/results.json`` (or ``--out``).
@@ -124,12 +127,15 @@ def simulator(quick: bool) -> dict:
 
 # --- the whole run ---------------------------------------------------------------------------
 def run(quick: bool, scale_sizes, scale_duration: float, loop_duration: float,
-        out_dir: Path | None) -> dict:
+        out_dir: Path | None, rt_priority: int | None = None) -> dict:
     from benchmarks import loop_timing, pose_age, scale
+
+    prio = loop_timing.default_priority(rt_priority)
 
     res: dict = {"meta": {"started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                           "quick": quick, "cpus": os.cpu_count(), "python": platform.python_version(),
-                          "machine": platform.platform(), "load_avg_start": _load()}}
+                          "machine": platform.platform(), "load_avg_start": _load(),
+                          "rt_priority": prio}}
     t_all = time.monotonic()
 
     log("codec and bus ...")
@@ -141,13 +147,13 @@ def run(quick: bool, scale_sizes, scale_duration: float, loop_duration: float,
     res["simulator"]["load_avg_after"] = _load()
 
     log(f"loop timing ({loop_duration:g} s per rate, robot and bare loops concurrently) ...")
-    res["loop"] = loop_timing.run((100.0, 500.0), loop_duration)
+    res["loop"] = loop_timing.run((100.0, 500.0), loop_duration, prio)
     res["loop"]["load_avg_after"] = _load()
     log(loop_timing.table({k: v for k, v in res["loop"].items() if k != "load_avg_after"}))
 
     raw_s = 3.0 if quick else 30.0
     log(f"raw Zenoh baseline ({raw_s:g} s) ...")
-    raw = pose_age.raw_zenoh(raw_s)
+    raw = pose_age.raw_zenoh(raw_s, rt_priority=prio)
     raw["load_avg_after"] = _load()
 
     base = out_dir or Path(tempfile.mkdtemp(prefix="bench-launch-"))
@@ -165,9 +171,9 @@ def run(quick: bool, scale_sizes, scale_duration: float, loop_duration: float,
         "raw_zenoh_ms": raw, "stack_run": f"formation launch v-formation-{first['robots']}, "
         f"{first['duration_s']:g} s, 100 Hz", "stack_ms": stack,
         "ratio_p99": {k: (stack[k]["p99"] / raw["p99"]) if stack[k]["p99"] is not None else None
-                      for k in scale.AGES},
+                      for k in (*scale.AGES, "e2e_excess")},
         "ratio_p50": {k: (stack[k]["p50"] / raw["p50"]) if stack[k]["p50"] is not None else None
-                      for k in scale.AGES},
+                      for k in (*scale.AGES, "e2e_excess")},
     }
     res["meta"]["wall_s"] = time.monotonic() - t_all
     res["meta"]["load_avg_end"] = _load()
@@ -200,8 +206,9 @@ def summary(res: dict) -> list[dict]:
     names = {"e2e": "pose age: leader tick -> follower torque frame on CAN",
              "pub_rx": "pose age: leader put -> follower receive",
              "tick_rx": "pose age: leader tick -> follower receive",
-             "use": "pose age: leader tick -> follower tick using it"}
-    for k in ("e2e", "use", "tick_rx", "pub_rx"):
+             "use": "pose age: leader tick -> follower tick using it",
+             "e2e_excess": "pose age: e2e beyond the scheduled phase offset"}
+    for k in ("e2e", "e2e_excess", "use", "tick_rx", "pub_rx"):
         s = pa["stack_ms"][k]
         ratio = pa["ratio_p99"][k]
         add(f"{names[k]} p50/p99/max (ms)",
@@ -261,13 +268,16 @@ def main(argv=None) -> int:
     ap.add_argument("--scale-sizes", default=None, help="robot counts to try, upward (default 3,6,10,15,20,25)")
     ap.add_argument("--scale-duration", type=float, default=None, help="s per scale run (default 60)")
     ap.add_argument("--loop-duration", type=float, default=None, help="s per loop rate (default 60)")
+    ap.add_argument("--rt-priority", type=int, default=None,
+                    help="SCHED_FIFO priority of the loop and raw-Zenoh baseline processes "
+                    "(default: the robots' priority in formation launch; 0 = SCHED_OTHER)")
     ap.add_argument("--runs-dir", default=None, help="keep the launch runs here (default: a temp dir)")
     a = ap.parse_args(argv)
     sizes = a.scale_sizes or ("3" if a.quick else "3,6,10,15,20,25")
     res = run(a.quick, tuple(int(s) for s in sizes.split(",")),
               a.scale_duration or (4.0 if a.quick else 60.0),
               a.loop_duration or (2.0 if a.quick else 60.0),
-              Path(a.runs_dir) if a.runs_dir else None)
+              Path(a.runs_dir) if a.runs_dir else None, a.rt_priority)
     out = Path(a.out) if a.out else RESULTS
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2, default=float) + "\n")

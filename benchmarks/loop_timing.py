@@ -13,7 +13,9 @@ For each rate two child processes start together and run for the same wall time:
 * ``bare``: ``while True: deadline += T; clock.sleep_until(deadline)`` with the same clock
   (same sleep-then-spin strategy) and nothing else: the limit of this kernel and interpreter.
 
-Both record wake-up times in :class:`agents.loop.LoopStats`, so jitter
+Both run at the scheduling policy ``formation launch`` gives robot processes (SCHED_FIFO at
+``formation.launch.RT_ROBOT``, falling back to SCHED_OTHER where not permitted;
+``--rt-priority 0`` for SCHED_OTHER).  Both record wake-up times in :class:`agents.loop.LoopStats`, so jitter
 (|actual period - T| between consecutive wake-ups), latency and overruns are computed by the
 same code.  The figure is the ratio robot p99 jitter / bare p99 jitter.
 """
@@ -69,10 +71,21 @@ def _robot_tick_body():
     return body
 
 
-def child(kind: str, rate: float, duration: float, start_at: float) -> dict:
+def default_priority(prio: int | None) -> int:
+    """The robots' SCHED_FIFO priority in ``formation launch`` unless given."""
+    if prio is not None:
+        return prio
+    from formation.launch import RT_ROBOT
+    return RT_ROBOT
+
+
+def child(kind: str, rate: float, duration: float, start_at: float, rt_priority: int = 0) -> dict:
     """Run one loop until ``duration`` wall s after the shared monotonic ``start_at``."""
     from agents.loop import FixedRateLoop, LoopStats
+    from agents.runtime import set_realtime
     from formation.clock import RealClock
+
+    rt = set_realtime(rt_priority, f"loop_timing {kind}")
 
     period = 1.0 / rate
     clock = RealClock(epoch=start_at)              # clock 0 = the shared start instant
@@ -107,7 +120,8 @@ def child(kind: str, rate: float, duration: float, start_at: float) -> dict:
                 k += missed
     gc.enable()
     out = stats.summary()
-    out.update(kind=kind, rate_hz=rate, duration_s=duration)
+    out.update(kind=kind, rate_hz=rate, duration_s=duration,
+               sched=f"SCHED_FIFO {rt_priority}" if rt else "SCHED_OTHER")
     if kind == "robot":
         import numpy as np
         ex = stats._exec[:stats.n]
@@ -116,12 +130,13 @@ def child(kind: str, rate: float, duration: float, start_at: float) -> dict:
     return out
 
 
-def run_pair(rate: float, duration: float) -> dict:
-    """Robot loop and bare loop in two processes started together (concurrently)."""
+def run_pair(rate: float, duration: float, rt_priority: int = 0) -> dict:
+    """Robot loop and bare loop in two processes started together (concurrently), both
+    at ``rt_priority`` (SCHED_FIFO; 0 = SCHED_OTHER)."""
     start_at = time.monotonic() + 3.0              # both import, warm up, then start on one instant
     procs = {kind: subprocess.Popen([sys.executable, "-m", "benchmarks.loop_timing", "--child", kind,
                                      "--rate", repr(rate), "--duration", repr(duration),
-                                     "--start-at", repr(start_at)],
+                                     "--start-at", repr(start_at), "--rt-priority", str(rt_priority)],
                                     stdout=subprocess.PIPE, text=True, cwd=ROOT)
              for kind in ("robot", "bare")}
     res = {}
@@ -142,8 +157,8 @@ def run_pair(rate: float, duration: float) -> dict:
     return res
 
 
-def run(rates=(100.0, 500.0), duration: float = 60.0) -> dict:
-    return {f"{rate:g}Hz": run_pair(rate, duration) for rate in rates}
+def run(rates=(100.0, 500.0), duration: float = 60.0, rt_priority: int = 0) -> dict:
+    return {f"{rate:g}Hz": run_pair(rate, duration, rt_priority) for rate in rates}
 
 
 def table(rows: dict) -> str:
@@ -164,14 +179,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.loop_timing", description=__doc__.splitlines()[0])
     ap.add_argument("--rates", default="100,500")
     ap.add_argument("--duration", type=float, default=60.0, help="wall seconds per rate")
+    ap.add_argument("--rt-priority", type=int, default=None,
+                    help="SCHED_FIFO priority of both loops (default: the launcher's robot "
+                    "priority, formation.launch.RT_ROBOT; 0 = SCHED_OTHER)")
     ap.add_argument("--child", choices=("robot", "bare"), help=argparse.SUPPRESS)
     ap.add_argument("--rate", type=float, help=argparse.SUPPRESS)
     ap.add_argument("--start-at", type=float, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child:
-        print(json.dumps(child(a.child, a.rate, a.duration, a.start_at)), flush=True)
+        print(json.dumps(child(a.child, a.rate, a.duration, a.start_at, a.rt_priority or 0)), flush=True)
         return 0
-    rows = run(tuple(float(x) for x in a.rates.split(",")), a.duration)
+    rows = run(tuple(float(x) for x in a.rates.split(",")), a.duration, default_priority(a.rt_priority))
     print(table(rows))
     return 0
 

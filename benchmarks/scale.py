@@ -147,7 +147,7 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
                                  for v in ext.get("robots", {}).values()) if ext.get("robots") else None,
         "exec_p99_ms_max": max(((v.get("exec_ms") or {}).get("p99") or 0.0)
                                for v in ext.get("robots", {}).values()) if ext.get("robots") else None,
-        "pose_age_ms": {k: ages[k] for k in AGES},
+        "pose_age_ms": {k: ages[k] for k in (*AGES, "e2e_excess")},
         "age_p99_ok": age_ok,
         "passed_without_age": all(v for k, v in checks.items() if not k.startswith("pose_age")),
         "pose_age_per_follower": ages["per_follower"],
