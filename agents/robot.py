@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from agents import runtime
-from agents.estimator import PoseFilter
+from agents.estimator import quantised_filter
 from agents.loop import FixedRateLoop
 from formation.core.agent import Agent, State
 from formation.core.dynamics import body_velocity
@@ -95,18 +95,18 @@ class Robot:
 
         # --- CAN feedback (written by drain_can) ---
         self.hb: dict[int, tuple[int, int, float]] = {}          # node -> (error, state, t)
-        self.enc_vel = {self.left: 0.0, self.right: 0.0}
-        self.enc_new = {self.left: False, self.right: False}
-        self.fix: tuple[float, float, float] | None = None
-        self.fix_new = False
-        self.fix_counter = -1
+        self.pending: dict[int, tuple[float, float]] = {}        # node -> (pos, vel) this burst
+        self.sample = None             # (right (pos, vel), left (pos, vel), fix, counter)
+        self.sample_new = False
+        self.enc_base: tuple[float, float] | None = None
+        self.sample_t: float | None = None
         self.pose_rx = E2EReceiver(timeout=POSE_TIMEOUT_TICKS * self.T)
-        self.filter = PoseFilter(pose_gain)
+        self.filter = quantised_filter(scn.plant["pose_noise"], pose_gain)
         self.last_predict_t: float | None = None
         self.counters = {"can_rx": 0, "can_tx": 0, "can_errors": 0, "pose_not_ok": 0,
                          "zenoh_errors": 0, "watchdog_rearms": 0, "hold_ticks": 0,
                          "leader_missing": 0, "pose_timeouts": 0, "stale_fix_ticks": 0,
-                         "stale_encoder_ticks": 0}
+                         "stale_encoder_ticks": 0, "old_bursts": 0}
 
         # --- Zenoh ---
         self.poses: dict[int, Pose] = {}
@@ -184,23 +184,32 @@ class Robot:
             self.counters["can_rx"] += 1
             try:
                 if msg.arbitration_id == self.pose_id:
+                    # the fix ends the plant's sensor burst of one tick: commit the
+                    # burst's encoder estimates together with it (never mix two ticks)
                     status, _, _, sig = cc.decode_e2e(msg, self.pose_rx, now)
+                    pend = self.pending
                     if status is E2EStatus.OK:
-                        self.fix = (sig["x"], sig["y"], sig["theta"])
-                        self.fix_counter = int(sig["counter"])
-                        self.fix_new = True
+                        fix = (sig["x"], sig["y"], sig["theta"])
+                        counter = int(sig["counter"])
                     else:
                         self.counters["pose_not_ok"] += 1
+                        fix, counter = None, None
+                    if self.left in pend and self.right in pend:
+                        self.sample = (pend[self.right], pend[self.left], fix, counter)
+                        self.sample_new = True
+                    elif fix is not None:
+                        self.sample = (None, None, fix, counter)
+                        self.sample_new = True
+                    pend.clear()
                     continue
                 name, node, sig = cc.decode(msg)
             except ProtocolError:
                 self.counters["can_errors"] += 1
                 continue
-            if node not in self.enc_new:
+            if node not in self.nodes:
                 continue
             if name == cc.NAME_ENCODER_ESTIMATES:
-                self.enc_vel[node] = sig["vel_estimate"]
-                self.enc_new[node] = True
+                self.pending[node] = (sig["pos_estimate"], sig["vel_estimate"])
             elif name == cc.NAME_HEARTBEAT:
                 self.hb[node] = (int(sig["axis_error"]), int(sig["axis_state"]), now)
 
@@ -227,28 +236,47 @@ class Robot:
 
     # --- estimation -----------------------------------------------------------------------
     def estimate(self, t: float, tick_index: int | None = None) -> State:
-        """Own state at tick time t.  With ``tick_index`` (the clock's grid index of this
-        tick) a fix whose alive counter belongs to an earlier tick is not blended in
-        (odometry carries the estimate) and is counted as stale."""
-        if self.enc_new[self.left] and self.enc_new[self.right]:
-            om_r = cc.axis_to_wheel("right", self.enc_vel[self.right]) * TWO_PI
-            om_l = cc.axis_to_wheel("left", self.enc_vel[self.left]) * TWO_PI
-            v, w = body_velocity(om_r, om_l, self.params)
-            self.enc_new[self.left] = self.enc_new[self.right] = False
-        else:                      # no fresh encoder estimates: dead-reckon at the last v, w
-            v, w = self.filter.v, self.filter.w
-            self.counters["stale_encoder_ticks"] += 1
-        dt = 0.0 if self.last_predict_t is None else t - self.last_predict_t
-        self.filter.predict(v, w, dt)
-        self.last_predict_t = t
-        if self.fix_new and (tick_index is None or self.fix_counter == tick_index % 15
-                             or not self.filter.initialised):
-            self.filter.correct(*self.fix)
-            self.fix_new = False
+        """Own state at tick time t.
+
+        Odometry from the encoder positions (exact wheel travel since the last sample),
+        then the localisation fix of the same sensor burst.  With ``tick_index`` (this
+        tick's index on the clock grid) the fix's alive counter tells how many ticks old
+        the burst is (the plant sends a tick's encoder estimates, then its fix); an old
+        burst is extrapolated to t at its v, w, and so is the estimate when no burst came
+        (counted as stale)."""
+        f = self.filter
+        if self.sample_new:
+            self.sample_new = False
+            right, left, fix, counter = self.sample
+            age = 0
+            if counter is not None and tick_index is not None and f.initialised:
+                # ticks the burst is older than this tick (negative: this tick runs late
+                # and already sees the next tick's burst)
+                age = (tick_index - counter + 7) % 15 - 7
+            if age:
+                self.counters["old_bursts"] += 1
+            if right is not None:
+                pr = cc.axis_to_wheel("right", right[0]) * TWO_PI
+                pl = cc.axis_to_wheel("left", left[0]) * TWO_PI
+                v, w = body_velocity(cc.axis_to_wheel("right", right[1]) * TWO_PI,
+                                     cc.axis_to_wheel("left", left[1]) * TWO_PI, self.params)
+                if self.enc_base is not None:
+                    ds, dth = body_velocity(pr - self.enc_base[0], pl - self.enc_base[1],
+                                            self.params)
+                    f.advance(ds, dth, v, w)
+                else:
+                    f.v, f.w = v, w
+                self.enc_base = (pr, pl)
+            else:
+                self.counters["stale_encoder_ticks"] += 1
+            if fix is not None:
+                f.correct(*fix)
+            self.sample_t = t - age * self.T
         else:
             self.counters["stale_fix_ticks"] += 1
-        f = self.filter
-        return State(f.x, f.y, f.theta, f.v, f.w)
+        lag = t - self.sample_t if self.sample_t is not None else 0.0
+        x, y, th = f.extrapolated(lag)
+        return State(x, y, th, f.v, f.w)
 
     def publish_pose(self, now: float, own: State) -> None:
         self.seq += 1
@@ -366,7 +394,7 @@ class Robot:
         gc.disable()                      # no collector pauses inside ticks (collected in warm_up)
         self.loop = loop = FixedRateLoop(clock, self.T, t0=self.t0, phase=self.phase)
         loop.k = 0                        # a late first tick runs late, then skips
-        self.last_predict_t = None        # scenario time from here on
+        self.sample_t = None              # scenario time from here on
         self.mode = "run"
         status_every = max(1, int(round(self.rate * clock.speed)))      # ~1 wall second
         can_status_every = max(1, int(round(self.rate / 10)))
@@ -541,7 +569,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="tick offset after the plant's sensor frames, fraction of the period "
                     f"(default {PHASE} + {PHASE_STAGGER} per leader-chain level)")
     ap.add_argument("--pose-gain", type=float, default=0.02,
-                    help="complementary-filter gain of the localisation fix (1 = raw fix)")
+                    help="complementary-filter gain of the localisation fix when [plant] "
+                    "pose_noise > 0 (noise-free fixes: set-membership, gain 1 beyond the band)")
 
 
 def run(args) -> int:

@@ -9,6 +9,9 @@ Common options of ``formation plant`` and ``formation robot`` (the launcher pass
     --connect EP       Zenoh endpoint to connect to (repeatable), tcp/127.0.0.1:<port>
     --zenoh-mode M     peer (default) | client (no listener; every sample through the router)
     --allow-remote     accept Zenoh endpoints off 127.0.0.1 (deployments, test namespaces)
+    --zenoh-ca F, --zenoh-cert F, --zenoh-key F
+                       the mTLS secure profile (docs/zenoh-security.md): client of a tls/
+                       router, this process's certificate (CN = robot-<id> | plant)
     --can-interface I  python-can interface: auto | socketcan | formation_udp | virtual
     --can-ifname IF, --can-local-address A, --can-ttl N
                        the UDP fallback bus's interface / address / multicast TTL (default
@@ -45,6 +48,11 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
                     help="Zenoh session mode (default peer; client: no listener, connect to a router)")
     ap.add_argument("--allow-remote", action="store_true",
                     help="allow Zenoh endpoints that are not on 127.0.0.1 (real deployment)")
+    ap.add_argument("--zenoh-ca", default=None,
+                    help="mTLS secure profile: the deployment CA (PEM); needs --zenoh-cert/--zenoh-key, "
+                    "tls/ endpoints and --zenoh-mode client")
+    ap.add_argument("--zenoh-cert", default=None, help="mTLS: this process's certificate (PEM)")
+    ap.add_argument("--zenoh-key", default=None, help="mTLS: this process's private key (PEM)")
     ap.add_argument("--can-interface", default="auto",
                     help="python-can interface: auto | socketcan | formation_udp (default auto)")
     ap.add_argument("--can-ifname", default=None,
@@ -108,9 +116,29 @@ def open_zenoh(connect: list[str], listen: list[str] | None, mode: str = "peer",
 
 
 def open_zenoh_from_args(args):
-    """The process's Zenoh session from --connect/--listen/--zenoh-mode/--allow-remote."""
-    return open_zenoh(args.connect, args.listen, getattr(args, "zenoh_mode", "peer"),
-                      getattr(args, "allow_remote", False))
+    """The process's Zenoh session from --connect/--listen/--zenoh-mode/--allow-remote and,
+    for the secure profile, --zenoh-ca/--zenoh-cert/--zenoh-key.  Option mistakes raise
+    formation.cli.UsageError (one line, exit 2)."""
+    from formation.cli import UsageError
+    tls = [getattr(args, f"zenoh_{k}", None) for k in ("ca", "cert", "key")]
+    mode = getattr(args, "zenoh_mode", "peer")
+    remote = getattr(args, "allow_remote", False)
+    try:
+        if any(tls):
+            from protocol.zenoh_config import TlsFiles, open_session, secure_client_config
+            if not all(tls):
+                raise ValueError("--zenoh-ca, --zenoh-cert and --zenoh-key go together")
+            if mode != "client" or args.listen:
+                raise ValueError("the mTLS profile is client mode only (--zenoh-mode client, "
+                                 "no --listen): every sample crosses the router's ACL")
+            for f in tls:
+                if not Path(f).is_file():
+                    raise ValueError(f"no such file: {f}")
+            return open_session(secure_client_config(
+                args.connect, TlsFiles(ca=tls[0], cert=tls[1], key=tls[2]), allow_remote=remote))
+        return open_zenoh(args.connect, args.listen, mode, remote)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 def set_realtime(priority: int, prog: str) -> bool:

@@ -127,6 +127,23 @@ def _ffill(a: np.ndarray, fill: float = 0.0) -> np.ndarray:
     return out
 
 
+def _interp(a: np.ndarray, fill: float = 0.0, angle: bool = False) -> np.ndarray:
+    """Fill NaN gaps (ticks a robot skipped after an overrun) by linear interpolation
+    between the neighbouring recorded ticks (angles unwrapped); leading NaN -> fill,
+    trailing NaN -> last value."""
+    a = np.array(a, dtype=float)
+    ok = ~np.isnan(a)
+    if not ok.any():
+        return np.full_like(a, fill)
+    k = np.arange(len(a))
+    v = np.unwrap(a[ok]) if angle else a[ok]
+    out = np.interp(k, k[ok], v)
+    out[k < k[ok][0]] = fill
+    if angle:
+        out = (out + np.pi) % (2 * np.pi) - np.pi
+    return out
+
+
 def merge(scn, out: Path) -> dict | None:
     """plant.npz + robot<N>.npz -> trajectory cols (same schema as simulate), by tick."""
     from .report import rows_from_grid
@@ -168,13 +185,18 @@ def merge(scn, out: Path) -> dict | None:
     T = last + 1
     t = np.arange(T) / rate
     fields = {}
+    # a tick a robot skipped (overrun) has no record: the reference and the surfaces are
+    # interpolated between its neighbours, the torque is held (as the axis holds it)
     for name in ("x_ref", "y_ref", "theta_ref", "tau_right", "tau_left", "s1", "s2"):
         cols = []
         for i, rid in enumerate(ids):
             a = recs[rid][name][:T]
             fill = {"x_ref": scn.robots[i].start[0], "y_ref": scn.robots[i].start[1],
                     "theta_ref": scn.robots[i].start[2]}.get(name, 0.0)
-            cols.append(_ffill(a, fill))
+            if name.startswith("tau"):
+                cols.append(_ffill(a, fill))
+            else:
+                cols.append(_interp(a, fill, angle=name == "theta_ref"))
         fields[name] = np.stack(cols, axis=1)
     for j, name in enumerate(("x", "y", "theta", "v", "w")):
         fields[name] = state[:T, :, j]
@@ -191,7 +213,15 @@ def launch_extras(scn, out: Path) -> dict:
             continue
         tm = json.loads(f.read_text())
         loop = tm.get("loop", {})
+        filled = None
+        npz0 = out / f"robot{r.id}.npz"
+        if npz0.exists():
+            t_rec = np.load(npz0)["t"]
+            valid = np.nonzero(~np.isnan(t_rec))[0]
+            if len(valid):
+                filled = int(np.isnan(t_rec[:valid[-1] + 1]).sum())
         ext["robots"][str(r.id)] = {
+            "skipped_ticks_filled": filled,
             "overruns": loop.get("overruns"), "ticks": loop.get("ticks"),
             "jitter_ms": loop.get("jitter_ms"), "latency_ms": loop.get("latency_ms"),
             "exec_ms": loop.get("exec_ms"), "leader_pose_age_ms": tm.get("leader_pose_age_ms"),

@@ -105,9 +105,12 @@ class Axis:
         return self.sign * self.torque()
 
     def integrate_encoder(self, wheel_speed: float, dt: float) -> None:
-        """Advance the encoder: true forward wheel speed in rad/s over dt s (axis-side turns)."""
-        self.vel = self.sign * wheel_speed / (2.0 * math.pi)
-        self.pos += self.vel * dt
+        """Advance the encoder over dt s to the true forward wheel speed ``wheel_speed``
+        (rad/s) at the end of the interval (axis-side turns).  Trapezoid rule: exact, since
+        the plant steps intervals of constant torque (linear wheel speed)."""
+        vel = self.sign * wheel_speed / (2.0 * math.pi)
+        self.pos += 0.5 * (self.vel + vel) * dt
+        self.vel = vel
 
     @property
     def armed(self) -> bool:

@@ -94,6 +94,8 @@ class PlantProcess:
                          "sensor_late": 0, "wakes": 0, "physics_steps": 0}
         self.t0: float | None = None
         self.t_phys: float | None = None                # clock time the physics state is at
+        self.j_phys = 0                                 # physics steps done since t0
+        self.tick_base = 0                              # t0 = tick_base * T
         self.pub_world = session.declare_publisher(keys.obstacles_key(team))
         self.pub_truth = session.declare_publisher(keys.truth_key(team))
         self.alive = AliveWatcher(session, keys.all_alive_robots_key(team))
@@ -156,13 +158,23 @@ class PlantProcess:
         return np.array([[ar.wheel_torque(), al.wheel_torque()] for ar, al in self.robot_axes])
 
     def integrate_to(self, target: float) -> None:
-        """Advance the physics over whole grid steps up to ``target`` (clock time),
-        stopping at each control tick to record the truth."""
+        """Advance the physics over whole grid steps up to clock time ``target``."""
         if self.t_phys is None:
             return
+        self.integrate_steps(int(math.floor((target - self.t0) / self.h + 1e-9)))
+
+    def integrate_to_tick(self, tick_index: int) -> None:
+        """Advance the physics exactly to the control tick ``tick_index`` of the clock grid
+        (integer arithmetic: the sensor burst of a tick is never a step early or late)."""
+        if self.t_phys is None:
+            return
+        self.integrate_steps((tick_index - self.tick_base) * self.substeps)
+
+    def integrate_steps(self, j_end: int) -> None:
+        """Advance over whole physics steps up to step ``j_end`` after t0, stopping at each
+        control tick to record the truth."""
         h, t0 = self.h, self.t0
-        j_now = int(round((self.t_phys - t0) / h))
-        j_end = int(math.floor((target - t0) / h + 1e-9))
+        j_now = self.j_phys
         if j_end <= j_now:
             return
         tau = self.torques()
@@ -180,6 +192,7 @@ class PlantProcess:
             j_now = j_next
             if j_now % self.substeps == 0:
                 self.record(j_now // self.substeps, tau)
+        self.j_phys = j_now
         self.t_phys = t0 + j_now * h
 
     def _encoders(self, dt: float) -> None:
@@ -201,13 +214,13 @@ class PlantProcess:
         self.record(0, np.zeros((self.n, 2)))
 
     # --- outputs -----------------------------------------------------------------------
-    def send_sensors(self, tick_time: float) -> None:
-        """Encoder estimates and localisation fixes of the grid tick at ``tick_time``.
+    def send_sensors(self, tick: int) -> None:
+        """Encoder estimates and localisation fixes of the clock-grid tick ``tick``.
 
-        The fix's E2E alive counter is the clock's tick index mod 15 (so +1 per frame, and
-        a robot can tell a fix of an earlier tick from the current one)."""
+        The fix's E2E alive counter is the tick index mod 15 (so +1 per frame, and a robot
+        can tell a burst of an earlier or later tick from the current one)."""
         pose = self.loc.measure(self.plant.state)
-        c = int(round(tick_time / self.T)) % 15
+        c = tick % 15
         for i, rid in enumerate(self.ids):
             bus = self.buses[rid]
             for ax in self.robot_axes[i]:
@@ -250,7 +263,8 @@ class PlantProcess:
         runtime.ready_line("plant")
         robot_keys = [keys.alive_robot_key(self.team, rid) for rid in self.ids]
         now = clock.now()
-        next_tick = math.ceil(now / T) * T
+        tick = math.ceil(now / T)                       # integer index on the clock grid
+        next_tick = tick * T
         next_hb = now
         next_world = math.inf
         next_truth = math.inf
@@ -271,13 +285,14 @@ class PlantProcess:
                 self.t_phys = self.t0
                 self.start_record()
             if now >= next_tick:
-                self.integrate_to(next_tick)          # the state exactly at the tick
+                self.integrate_to_tick(tick)          # the state exactly at the tick
                 self.sensor_lat.append(clock.to_wall(now - next_tick))
-                self.send_sensors(next_tick)
+                self.send_sensors(tick)
                 missed = int((now - next_tick) // T)
                 if missed:
                     self.counters["sensor_late"] += missed
-                next_tick += (missed + 1) * T
+                tick += missed + 1
+                next_tick = tick * T
             self.integrate_to(now)                    # old torques up to the arrival
             if ready:
                 self.drain(ready, now)
@@ -289,7 +304,8 @@ class PlantProcess:
                 next_hb += HEARTBEAT_PERIOD * max(1, math.ceil((now - next_hb) / HEARTBEAT_PERIOD + 1e-9))
             if self.t0 is None and self.alive.wait_all(robot_keys, timeout=0):
                 margin = max(START_MARGIN_WALL * clock.speed, 5 * T)
-                self.t0 = math.ceil((now + margin) / T) * T
+                self.tick_base = math.ceil((now + margin) / T)
+                self.t0 = self.tick_base * T
                 next_world = now
                 next_truth = now
             if self.t0 is not None:

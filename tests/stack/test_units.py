@@ -62,8 +62,11 @@ def test_estop_goes_idle_with_error():
 
 def test_encoder_integrates_axis_side_turns():
     a = Axis(2, "left", 0.1, 1.0)
-    a.integrate_encoder(2 * math.pi, 0.5)        # forward 1 turn/s for 0.5 s, mirrored axis
+    a.integrate_encoder(2 * math.pi, 0.0)        # spun up to 1 turn/s forward (mirrored axis)
+    a.integrate_encoder(2 * math.pi, 0.5)        # constant for 0.5 s
     assert a.vel == pytest.approx(-1.0) and a.pos == pytest.approx(-0.5)
+    a.integrate_encoder(0.0, 1.0)                # linear ramp down to 0 over 1 s: trapezoid
+    assert a.pos == pytest.approx(-1.0)
 
 
 def test_localisation_noise_is_seeded():
@@ -75,7 +78,7 @@ def test_localisation_noise_is_seeded():
 
 
 def test_pose_filter_tracks_a_quantised_straight_line():
-    f = PoseFilter(0.05)
+    f = PoseFilter(0.05, (0.0005, 0.0))
     dt, v = 0.01, 0.5
     for k in range(500):
         x = v * k * dt
@@ -87,3 +90,11 @@ def test_pose_filter_tracks_a_quantised_straight_line():
 def test_ffill():
     a = np.array([np.nan, 1.0, np.nan, 3.0, np.nan])
     assert _ffill(a, 9.0).tolist() == [9.0, 1.0, 1.0, 3.0, 3.0]
+
+
+def test_interp_fills_skipped_ticks():
+    from formation.launch import _interp
+    a = np.array([np.nan, 1.0, np.nan, 3.0, np.nan])
+    assert _interp(a, 9.0).tolist() == [9.0, 1.0, 2.0, 3.0, 3.0]
+    th = np.array([3.1, np.nan, -3.1])
+    assert abs(abs(_interp(th, angle=True)[1]) - np.pi) < 0.05
