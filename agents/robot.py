@@ -592,7 +592,11 @@ def run(args) -> int:
     clock = runtime.make_clock(args)
     team = runtime.team_name(scn, args.team)
     bus = runtime.open_can(args.can_interface, args.id, args.can_prefix, **runtime.can_options(args))
-    session = runtime.open_zenoh_from_args(args)
+    try:
+        session = runtime.open_zenoh_from_args(args)
+    except BaseException:
+        bus.shutdown()                    # a Zenoh option mistake stays a one-line error
+        raise
     robot = Robot(scn, args.id, clock, bus, session, team, args.out, phase=args.phase,
                   pose_gain=args.pose_gain, stop=stop)
     rc = 0
