@@ -1,9 +1,10 @@
 """Run observer for tests that start the stack's processes themselves (no launcher).
 
     python tests/deploy_observer.py --connect tcp/10.x.y.1:7447 --team T --robots 1,2,3 \
-        --duration 120 [--allow-remote] [--timeout WALL_S]
+        --duration 120 [--allow-remote] [--timeout WALL_S] [--ca CA --cert PEM --key KEY]
 
-A Zenoh *client* of the router (multicast scouting off, as every session of the project).
+A Zenoh *client* of the router (multicast scouting off, as every session of the project;
+with --ca/--cert/--key the mTLS secure profile, identity = the certificate's CN).
 Prints, one line each, on stdout:
 
 * ``READY all`` once the plant's and every robot's liveliness token are alive;
@@ -29,7 +30,8 @@ from formation.sim import SETTLE  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.errors import ProtocolError  # noqa: E402
 from protocol.messages import Status, Truth  # noqa: E402
-from protocol.zenoh_config import AliveWatcher, client_config, open_session  # noqa: E402
+from protocol.zenoh_config import (AliveWatcher, TlsFiles, client_config, open_session,  # noqa: E402
+                                   secure_client_config)
 
 
 def main(argv=None) -> int:
@@ -39,6 +41,9 @@ def main(argv=None) -> int:
     ap.add_argument("--robots", required=True, help="comma-separated robot ids")
     ap.add_argument("--duration", type=float, required=True, help="scenario duration (s)")
     ap.add_argument("--allow-remote", action="store_true")
+    ap.add_argument("--ca", help="mTLS secure profile: CA, with --cert/--key (CN e.g. recorder)")
+    ap.add_argument("--cert")
+    ap.add_argument("--key")
     ap.add_argument("--timeout", type=float, default=600.0, help="wall s for the whole run")
     a = ap.parse_args(argv)
     ids = [int(x) for x in a.robots.split(",") if x]
@@ -71,7 +76,12 @@ def main(argv=None) -> int:
         with cond:
             cond.notify_all()
 
-    session = open_session(client_config(a.connect, allow_remote=a.allow_remote))
+    if a.ca:
+        tls = TlsFiles(ca=a.ca, cert=a.cert, key=a.key)
+        cfg = secure_client_config(a.connect, tls, allow_remote=a.allow_remote)
+    else:
+        cfg = client_config(a.connect, allow_remote=a.allow_remote)
+    session = open_session(cfg)
     try:
         watcher = AliveWatcher(session, keys.all_alive_key(team), on_change=on_alive)
         subs = [session.declare_subscriber(keys.all_status_key(team), on_status),

@@ -11,14 +11,20 @@ Topology (all of it created by this test, under a unique name prefix, deleted in
     netns <p>r<N>    eth0 10.77.6.1N/24  formation robot --id N (CAN channel robot<N>)
     netns <p>obs     eth0 10.77.6.9/24   run observer (tests/deploy_observer.py)
 
-Zenoh: every process is a *client* of the router (no peer links, multicast scouting off).
+Zenoh: every process is a *client* of the router (no peer links, multicast scouting off),
+with the deployment's secure profile when the openssl CLI is there: mTLS (one certificate
+per process, CN = identity, router certificate for IP 10.77.6.1) and the router's ACL
+(docs/zenoh-security.md); plain TCP otherwise (the report says which).
 CAN: the UDP fallback bus bound to each namespace's ``eth0`` and address, TTL 1, so a
 robot's channel reaches the plant across the bridge.  No address of the machine's own
 interfaces is used: the 10.77.6.0/24 addresses exist only inside these namespaces.
 
 Outcome checked (the same as on loopback): leader reaches its goal, zero collisions,
-each follower's formation error (rms and max) within the loopback run's bounds.  The
-loopback run is ``formation launch --router`` at the same ``--speed``.
+each follower's formation error within the loopback run's bounds (rms within 1.5x, worst
+instant within 2x + 5 cm).  The loopback run is ``formation launch --router`` at the same
+``--speed`` (FORMATION_MULTIHOST_SPEED, default 2).  FORMATION_MULTIHOST_ZENOH=tcp runs
+the namespaces without TLS.  The numbers of both runs go to ``comparison.json`` in the
+test's tmp dir and to stdout (``pytest -s``).
 """
 from __future__ import annotations
 
@@ -45,8 +51,12 @@ SUBNET = "10.77.6"
 ROUTER_PORT = 7447
 READY_WAIT = 60.0          # wall s for one process's READY line
 STOP_WAITS = (3.0, 2.0, 2.0)
-# multi-host vs loopback: formation error may be this much worse (factor, absolute m)
-FORM_FACTOR, FORM_SLACK = 1.5, 0.05
+# multi-host vs loopback (measured on the idle 2-core machine at 2x: loopback rms 0.014 m,
+# max 0.058-0.073 m; multi-host rms 0.014-0.016 m, max 0.058-0.12 m, the max being one
+# instant of a late leader pose): rms within 1.5x (the project's launch-vs-simulate rule),
+# worst instant within 2x + 5 cm
+RMS_FACTOR = 1.5
+MAX_FACTOR, MAX_SLACK = 2.0, 0.05
 
 pytestmark = pytest.mark.slow
 
@@ -207,6 +217,31 @@ def _stop_all(procs: list[Proc]) -> None:
             pass
 
 
+# --- PKI (secure profile) ------------------------------------------------------------------
+def _openssl(d: Path, *args: str) -> None:
+    subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True, timeout=30)
+
+
+def make_pki(d: Path, router_ip: str, names: list[str]) -> dict:
+    """CA + one certificate per name (CN = name), router with subjectAltName = its IP."""
+    d.mkdir(parents=True, exist_ok=True)
+    _openssl(d, "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+             "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2", "-subj", "/CN=formation-ca",
+             "-addext", "basicConstraints=critical,CA:TRUE",
+             "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+    files = {}
+    for cn in names:
+        _openssl(d, "req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
+                 "-keyout", f"{cn}.key", "-out", f"{cn}.csr", "-subj", f"/CN={cn}")
+        (d / f"{cn}.ext").write_text(f"basicConstraints=CA:FALSE\nsubjectAltName=IP:{router_ip}\n"
+                                     "keyUsage=digitalSignature\n"
+                                     "extendedKeyUsage=serverAuth,clientAuth\n")
+        _openssl(d, "x509", "-req", "-in", f"{cn}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+                 "-CAcreateserial", "-out", f"{cn}.pem", "-days", "2", "-extfile", f"{cn}.ext")
+        files[cn] = (str(d / "ca.pem"), str(d / f"{cn}.pem"), str(d / f"{cn}.key"))
+    return files
+
+
 # --- runs ------------------------------------------------------------------------------------
 def _metrics(out: Path, wall: float) -> dict:
     from formation.launch import finish
@@ -239,23 +274,40 @@ def run_loopback(out: Path) -> dict:
     return m
 
 
-def run_multihost(lan: Lan, out: Path) -> dict:
+def run_multihost(lan: Lan, out: Path, secure: bool) -> dict:
     from formation.scenario import load
-    from protocol.zenoh_config import config_dict
+    from protocol import zenoh_config as zc
     scn = load(str(SCENARIO))
     ids = [r.id for r in scn.robots]
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    router_ep = f"tcp/{lan.hosts['router']}:{ROUTER_PORT}"
-    cfg = out / "router.json5"
-    cfg.write_text(json.dumps(config_dict(mode="router", listen=[router_ep], gossip=False,
-                                          adminspace=True, allow_remote=True), indent=2))
     team = f"mh{os.getpid()}"
+    router_ip = lan.hosts["router"]
+    cfg = out / "router.json5"
+    tls: dict[str, list[str]] = {}
+    if secure:
+        names = ["router", zc.PLANT_CN, "recorder"] + [zc.robot_cn(r) for r in ids]
+        pki = make_pki(out / "pki", router_ip, names)
+        tls = {cn: ["--zenoh-ca", ca, "--zenoh-cert", cert, "--zenoh-key", key]
+               for cn, (ca, cert, key) in pki.items()}
+        router_ep = f"tls/{router_ip}:{ROUTER_PORT}"
+        ca, cert, key = pki["router"]
+        doc = zc.secure_router_dict([router_ep], zc.TlsFiles(ca=ca, cert=cert, key=key), team, ids,
+                                    allow_remote=True)
+    else:
+        router_ep = f"tcp/{router_ip}:{ROUTER_PORT}"
+        doc = zc.config_dict(mode="router", listen=[router_ep], gossip=False, adminspace=True,
+                             allow_remote=True)
+    cfg.write_text(json.dumps(doc, indent=2))
     epoch = time.monotonic()       # CLOCK_MONOTONIC is shared by all network namespaces
     py = sys.executable
     common = ["--speed", repr(SPEED), "--epoch", repr(epoch), "--team", team, "--out", str(out),
               "--zenoh-mode", "client", "--allow-remote", "--connect", router_ep,
               "--can-interface", "formation_udp", "--can-ifname", "eth0", "--can-ttl", "1"]
+    obs_tls: list[str] = []
+    if secure:
+        ca, cert, key = pki["recorder"]
+        obs_tls = ["--ca", ca, "--cert", cert, "--key", key]
     procs: list[Proc] = []
     robots: list[Proc] = []
     try:
@@ -267,18 +319,19 @@ def run_multihost(lan: Lan, out: Path) -> dict:
         obs = Proc("observer", lan.ns("obs"),
                    [py, str(OBSERVER), "--connect", router_ep, "--allow-remote", "--team", team,
                     "--robots", ",".join(map(str, ids)), "--duration", repr(scn.duration),
-                    "--timeout", repr(scn.duration / SPEED + 120.0)], logs)
+                    "--timeout", repr(scn.duration / SPEED + 120.0), *obs_tls], logs)
         procs.append(obs)
         plant = Proc("plant", lan.ns("plant"),
                      [py, "-m", "plant.process", str(SCENARIO), *common,
-                      "--can-local-address", lan.hosts["plant"]], logs)
+                      "--can-local-address", lan.hosts["plant"], *tls.get(zc.PLANT_CN, [])], logs)
         procs.append(plant)
         plant.wait_line("READY plant", READY_WAIT)
         t_start = time.monotonic()
         for rid in ids:
             r = Proc(f"robot{rid}", lan.ns(f"r{rid}"),
                      [py, "-m", "agents.robot", str(SCENARIO), "--id", str(rid), *common,
-                      "--can-local-address", lan.hosts[f"r{rid}"]], logs)
+                      "--can-local-address", lan.hosts[f"r{rid}"],
+                      *tls.get(zc.robot_cn(rid), [])], logs)
             procs.append(r)
             robots.append(r)
         for r in robots:
@@ -297,7 +350,8 @@ def run_multihost(lan: Lan, out: Path) -> dict:
     for p in procs:
         assert p.p.poll() is not None, f"{p.name} (pid {p.pid}) still running"
     m = _metrics(out, wall)
-    m["multihost"] = {"end": end, "router": router_ep, "hosts": dict(lan.hosts)}
+    m["multihost"] = {"end": end, "router": router_ep, "hosts": dict(lan.hosts),
+                      "zenoh": "mtls+acl" if secure else "tcp"}
     for rid in ids:
         tm = json.loads((out / f"timing-robot{rid}.json").read_text())
         m["multihost"][f"robot{rid}_counters"] = tm.get("counters")
@@ -323,7 +377,9 @@ def lan():
 
 def test_paper_static_across_namespaces_matches_loopback(lan, tmp_path):
     loop = _summary(run_loopback(tmp_path / "loopback"))
-    multi_m = run_multihost(lan, tmp_path / "multihost")
+    want = os.environ.get("FORMATION_MULTIHOST_ZENOH", "mtls")      # mtls | tcp
+    secure = want == "mtls" and shutil.which("openssl") is not None
+    multi_m = run_multihost(lan, tmp_path / "multihost", secure)
     multi = _summary(multi_m)
     report = {"speed": SPEED, "loopback": loop, "multihost": multi,
               "multihost_detail": multi_m["multihost"]}
@@ -336,8 +392,8 @@ def test_paper_static_across_namespaces_matches_loopback(lan, tmp_path):
     assert multi["leader_reached_goal"], f"multi-host: leader did not reach the goal: {report}"
     assert multi["collisions"] == 0, report
     for rid in loop["form_rms"]:
-        for key in ("form_rms", "form_max"):
-            bound = max(FORM_FACTOR * loop[key][rid], loop[key][rid] + FORM_SLACK)
+        for key, bound in (("form_rms", RMS_FACTOR * loop["form_rms"][rid]),
+                           ("form_max", MAX_FACTOR * loop["form_max"][rid] + MAX_SLACK)):
             assert multi[key][rid] <= bound, (f"robot {rid} {key} {multi[key][rid]:.4f} m > "
                                               f"{bound:.4f} m (loopback {loop[key][rid]:.4f} m)")
     # nothing was lost on the way: the CAN fallback delivered, Zenoh delivered
