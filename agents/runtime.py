@@ -13,6 +13,7 @@ Common options of ``formation plant`` and ``formation robot`` (the launcher pass
                        the mTLS secure profile (docs/zenoh-security.md): client of a tls/
                        router, this process's certificate (CN = robot-<id> | plant)
     --can-interface I  python-can interface: auto | socketcan | formation_udp | virtual
+    --can-channel C    robot only: its CAN channel, e.g. can0 (default vcan<N> / robot<N>)
     --can-ifname IF, --can-local-address A, --can-ttl N
                        the UDP fallback bus's interface / address / multicast TTL (default
                        lo / 127.0.0.1 / 0: never leaves the host); ignored by SocketCAN
@@ -61,6 +62,9 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
                     help="UDP fallback bus: this host's address on --can-ifname (default 127.0.0.1)")
     ap.add_argument("--can-ttl", type=int, default=None,
                     help="UDP fallback bus: multicast TTL (default 0 = this host only; 1 = one link)")
+    ap.add_argument("--can-channel", default=None,
+                    help="robot only: this robot's CAN channel, e.g. can0 on the robot's computer "
+                    "(default vcan<N> for SocketCAN, <prefix>robot<N> for the fallback)")
     ap.add_argument("--can-prefix", default="",
                     help="prefix of the loopback fallback channel names (<prefix>robot<N>)")
     ap.add_argument("--rt-priority", type=int, default=0,
@@ -90,17 +94,21 @@ def can_channel(interface: str, robot_id: int, prefix: str = "") -> tuple[str, s
 
 
 def can_options(args) -> dict:
-    """Keywords for :func:`open_can` from --can-ifname/--can-local-address/--can-ttl (only the
-    ones given, so SocketCAN and the loopback defaults are untouched)."""
-    kw = {"ifname": getattr(args, "can_ifname", None),
+    """Keywords for :func:`open_can` from --can-channel/--can-ifname/--can-local-address/--can-ttl
+    (only the ones given, so SocketCAN and the loopback defaults are untouched)."""
+    kw = {"channel": getattr(args, "can_channel", None),
+          "ifname": getattr(args, "can_ifname", None),
           "local_address": getattr(args, "can_local_address", None),
           "ttl": getattr(args, "can_ttl", None)}
     return {k: v for k, v in kw.items() if v is not None}
 
 
-def open_can(interface: str, robot_id: int, prefix: str = "", **kw):
-    """The CAN bus of robot ``robot_id`` (see :func:`can_channel`)."""
+def open_can(interface: str, robot_id: int, prefix: str = "", channel: str | None = None, **kw):
+    """The CAN bus of robot ``robot_id`` (see :func:`can_channel`); ``channel`` (--can-channel,
+    e.g. ``can0``) overrides the derived name (auto: SocketCAN if that interface exists)."""
     from protocol.bus import open_bus
+    if channel:
+        return open_bus(interface=interface, channel=channel, **kw)
     iface, channel = can_channel(interface, robot_id, prefix)
     return open_bus(interface=iface, channel=channel, **kw)
 

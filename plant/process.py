@@ -357,6 +357,8 @@ def run(args) -> int:
     scn = load(args.scenario)
     if not args.speed > 0:
         raise UsageError("--speed must be > 0")
+    if args.can_channel:
+        raise UsageError("--can-channel is a robot option: the plant opens one channel per robot")
     stop = runtime.StopFlag().install()
     runtime.set_realtime(args.rt_priority, "plant")
     clock = runtime.make_clock(args)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import subprocess
 import sys
+import uuid
 from pathlib import Path
 
 import pytest
@@ -74,3 +75,24 @@ def test_robot_cli_remote_endpoint_without_allow_remote_exits_2():
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("formation: error:"), r.stderr
     assert "not on 127.0.0.1" in lines[0], r.stderr
+
+
+def test_can_channel_override():
+    a = _args("--can-channel", "can0")
+    assert runtime.can_options(a) == {"channel": "can0"}
+    name = f"t{uuid.uuid4().hex[:8]}"          # auto: no SocketCAN interface of that name here
+    bus = runtime.open_can("auto", 1, **runtime.can_options(_args("--can-channel", name)))
+    try:
+        assert bus.channel == name and bus.ttl == 0 and bus.ifname == "lo"
+    finally:
+        bus.shutdown()
+
+
+def test_plant_rejects_can_channel():
+    from formation import cli
+    cli._register_optional()
+    with pytest.raises(UsageError, match="robot option"):
+        args = cli.build_parser().parse_args(["plant", "scenarios/paper-static.toml",
+                                              "--can-channel", "can0"])
+        args.scenario = str(ROOT / args.scenario)
+        args.func(args)
