@@ -5,6 +5,8 @@ Common options of ``formation plant`` and ``formation robot`` (the launcher pass
 
     --speed X          clock speed (1 = real time)
     --epoch E          time.monotonic() reading shared by every process of a run
+    --clock S          monotonic (default) | realtime (CLOCK_REALTIME, synchronised across
+                       machines by chrony/PTP; docs/deploy.md)
     --team NAME        Zenoh key chunk of this run (isolates concurrent runs)
     --connect EP       Zenoh endpoint to connect to (repeatable), tcp/127.0.0.1:<port>
     --zenoh-mode M     peer (default) | client (no listener; every sample through the router)
@@ -38,6 +40,10 @@ from formation.clock import from_args
 def add_common_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("scenario", help="scenario TOML file")
     ap.add_argument("--speed", type=float, default=1.0, help="clock speed (default 1 = real time)")
+    ap.add_argument("--clock", choices=("monotonic", "realtime"), default="monotonic",
+                    help="time source: monotonic (default; one machine: its processes, containers "
+                    "and network namespaces) | realtime (CLOCK_REALTIME, kept in step across "
+                    "machines by chrony/PTP; --epoch is then a Unix time, e.g. 0)")
     ap.add_argument("--epoch", type=float, default=None,
                     help="shared clock epoch (time.monotonic() of the launcher); default: now")
     ap.add_argument("--team", default=None, help="Zenoh team key chunk (default: scenario name)")
@@ -167,7 +173,7 @@ def set_realtime(priority: int, prog: str) -> bool:
 def make_clock(args):
     if not args.speed > 0:
         raise SystemExit(2)
-    return from_args(args.speed, args.epoch)
+    return from_args(args.speed, args.epoch, getattr(args, "clock", "monotonic"))
 
 
 class StopFlag:

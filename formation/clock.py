@@ -42,35 +42,50 @@ class Clock:
         return {"kind": type(self).__name__, "speed": self.speed}
 
 
-class ScaledClock(Clock):
-    """Clock seconds = (time.monotonic() - epoch) * speed, shared across processes."""
+SOURCES = {"monotonic": time.monotonic, "realtime": time.time}
 
-    def __init__(self, speed: float = 1.0, epoch: float | None = None):
+
+class ScaledClock(Clock):
+    """Clock seconds = (source() - epoch) * speed, shared across processes.
+
+    ``source="monotonic"`` (default): CLOCK_MONOTONIC, one counter per kernel, so shared by
+    the processes, containers and network namespaces of one machine.  ``"realtime"``:
+    CLOCK_REALTIME (``time.time()``), the one that chrony/PTP keep in step across machines;
+    ``epoch`` is then a Unix time (0 = plain Unix seconds).  Let the synchronisation slew,
+    not step, while a run is going (chrony ``makestep`` only at boot)."""
+
+    def __init__(self, speed: float = 1.0, epoch: float | None = None, source: str = "monotonic"):
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed!r}")
+        if source not in SOURCES:
+            raise ValueError(f"clock source must be one of {sorted(SOURCES)}, got {source!r}")
         self.speed = float(speed)
-        self.epoch = time.monotonic() if epoch is None else float(epoch)
+        self.source = source
+        self._src = SOURCES[source]
+        self.epoch = self._src() if epoch is None else float(epoch)
 
     def now(self) -> float:
-        return (time.monotonic() - self.epoch) * self.speed
+        return (self._src() - self.epoch) * self.speed
 
     def sleep_until(self, t: float) -> None:
         wall_deadline = self.epoch + t / self.speed
+        src = self._src
         while True:
-            rest = wall_deadline - time.monotonic()
+            rest = wall_deadline - src()
             if rest <= 0:
                 return
             time.sleep(rest - _SPIN_MARGIN if rest > 2 * _SPIN_MARGIN else rest)
 
     def describe(self) -> dict:
-        return {"kind": type(self).__name__, "speed": self.speed, "epoch": self.epoch}
+        return {"kind": type(self).__name__, "speed": self.speed, "epoch": self.epoch,
+                "source": self.source}
 
 
 class RealClock(ScaledClock):
     """Real time: ScaledClock with speed 1."""
 
-    def __init__(self, epoch: float | None = None):
-        super().__init__(1.0, epoch)
+    def __init__(self, epoch: float | None = None, source: str = "monotonic"):
+        super().__init__(1.0, epoch, source)
 
 
 class LockstepClock(Clock):
@@ -102,6 +117,6 @@ class LockstepClock(Clock):
             self._t += dt
 
 
-def from_args(speed: float, epoch: float | None) -> ScaledClock:
-    """The clock a process builds from its --speed/--epoch options."""
-    return RealClock(epoch) if speed == 1.0 else ScaledClock(speed, epoch)
+def from_args(speed: float, epoch: float | None, source: str = "monotonic") -> ScaledClock:
+    """The clock a process builds from its --speed/--epoch/--clock options."""
+    return RealClock(epoch, source) if speed == 1.0 else ScaledClock(speed, epoch, source)

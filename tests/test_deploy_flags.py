@@ -96,3 +96,21 @@ def test_plant_rejects_can_channel():
                                               "--can-channel", "can0"])
         args.scenario = str(ROOT / args.scenario)
         args.func(args)
+
+
+def test_realtime_clock_for_several_machines():
+    import time
+
+    from formation.clock import ScaledClock
+    a = _args("--clock", "realtime", "--epoch", "0")
+    clock = runtime.make_clock(a)
+    assert clock.source == "realtime" and clock.describe()["source"] == "realtime"
+    assert abs(clock.now() - time.time()) < 0.5          # Unix seconds with --epoch 0
+    t = clock.now() + 0.02
+    clock.sleep_until(t)
+    assert clock.now() >= t
+    fast = ScaledClock(4.0, time.time(), "realtime")
+    assert 0.0 <= fast.now() < 1.0
+    assert runtime.make_clock(_args()).source == "monotonic"     # the default is unchanged
+    with pytest.raises(ValueError, match="clock source"):
+        ScaledClock(1.0, 0.0, "gps")
