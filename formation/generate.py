@@ -68,7 +68,7 @@ def to_toml(scn: Scenario) -> str:
         lines += [f"[{name}]", *table(d), ""]
     arrays = {"robots": [vars(r) for r in scn.robots],
               "obstacles": [vars(o) for o in scn.obstacles],
-              "outages": list(scn.extra.get("outages", ()))}
+              **{k: list(v) for k, v in scn.extra.items() if isinstance(v, tuple)}}
     for name, items in arrays.items():
         for it in items:
             lines += [f"[[{name}]]", *table(dict(it)), ""]

@@ -112,7 +112,17 @@ OUTAGE_KEYS: dict[str, tuple[str, Any]] = {
     "start": ("float0", REQUIRED),
     "duration": ("float+", REQUIRED),
 }
-ARRAYS = {"robots": ROBOT_KEYS, "obstacles": OBSTACLE_KEYS, "outages": OUTAGE_KEYS}
+CAN_FAULT_KEYS: dict[str, tuple[str, Any]] = {   # faults on one robot's CAN channel
+    "robot": ("int+", REQUIRED),                # whose channel (its robot process applies it)
+    "kind": ("choice:drop,delay,duplicate,corrupt,silent", REQUIRED),
+    "start": ("float0", REQUIRED),              # scenario s
+    "duration": ("float+", REQUIRED),           # s
+    "probability": ("prob1", 1.0),              # per frame (drop, delay, duplicate, corrupt)
+    "delay": ("float0", 0.02),                  # s, kind = "delay"
+    "direction": ("choice:rx,tx,both", "rx"),   # rx = feedback to the robot, tx = its commands
+}
+ARRAYS = {"robots": ROBOT_KEYS, "obstacles": OBSTACLE_KEYS, "outages": OUTAGE_KEYS,
+          "can_faults": CAN_FAULT_KEYS}
 
 
 # --- typed result -------------------------------------------------------------------------
@@ -212,10 +222,10 @@ def _check(value: Any, kind: str, where: str) -> Any:
         if kind == "float0" and value < 0:
             raise fail("expected a number >= 0")
         return value
-    if kind == "prob":
+    if kind in ("prob", "prob1"):
         value = _check(value, "float0", where)
-        if value >= 1.0:
-            raise fail("expected a probability in [0, 1)")
+        if value >= 1.0 and (kind == "prob" or value > 1.0):
+            raise fail("expected a probability in [0, 1" + (")" if kind == "prob" else "]"))
         return value
     if kind in ("pose", "xy", "float2"):
         n = 3 if kind == "pose" else 2
@@ -310,6 +320,9 @@ def parse(data: dict[str, Any], path: str = "<scenario>") -> Scenario:
             seen.add(cur.id)
             cur = by_id[cur.leader]
 
+    for i, f in enumerate(arrays["can_faults"]):
+        if f["robot"] not in by_id:
+            raise err(f"can_faults[{i}].robot", f"robot {f['robot']} does not exist")
     obstacles = tuple(ObstacleSpec(**o) for o in arrays["obstacles"])
     body = sections["robot"]["body_radius"]
     for i, r in enumerate(robots):
@@ -327,7 +340,7 @@ def parse(data: dict[str, Any], path: str = "<scenario>") -> Scenario:
         robots=tuple(robots), obstacles=obstacles,
         extra={**{k: v for k, v in sections.items() if k not in
                   {"scenario", "robot", "plant", "control", "planner", "follower"}},
-               "outages": tuple(arrays["outages"])},
+               **{k: tuple(v) for k, v in arrays.items() if k not in ("robots", "obstacles")}},
     )
 
 

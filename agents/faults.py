@@ -1,0 +1,158 @@
+"""Fault handling of the robot process, kept out of the loop's code (agents/robot.py):
+
+* :class:`LeaderLink`: the leader's Zenoh poses through the scenario's impaired
+  ``[link]`` (formation.core.link.Link, seeded ``scn.seed * 1009 + robot id`` as in
+  formation/sim.py), into the core's :class:`LeaderEstimate` (seq ordering, prediction to
+  "now", staleness stop).  Poses are offered from the Zenoh callback thread and moved
+  through the link by the loop at each tick (push with the receive time, pop_ready).
+* :class:`Rejects`: rejected input (garbage on a Zenoh key, wrong schema version, NaN/inf,
+  CAN frames with a wrong DLC or unknown id, ...) counted per source and kind, one log
+  line per kind, never an exception.
+* :class:`SafeStop`: brake to rest on the nominal model when the robot's own feedback is
+  gone or fails its E2E checks (zero torque is *not* a stop: the plant has no friction).
+  With encoder estimates still arriving it brakes on the measured (v, w); without them it
+  brakes open loop, predicting (v, w) from the torques it commands.
+* :func:`agent_at`: the control core started from a given pose (a robot restarted mid-run
+  joins from where it stands, not from its scenario start pose).
+* :func:`wrap_bus`: the CAN bus through :class:`protocol.fault_bus.FaultBus` when the
+  scenario has ``[[can_faults]]`` for this robot.
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import sys
+import threading
+
+from formation.core.agent import Agent, State
+from formation.core.dynamics import input_matrix, input_matrix_inverse
+from formation.core.leader_estimate import LeaderEstimate
+from formation.core.link import Link, LinkSpec
+
+STOP_DECEL = 1.0          # m/s^2 of the safe stop
+STOP_ALPHA = 2.0          # rad/s^2
+REST = 0.005              # m/s, rad/s: the safe stop holds zero torque below this
+
+
+def link_seed(scn, robot_id: int) -> int:
+    """The seed rule of formation/sim.py."""
+    return scn.seed * 1009 + robot_id
+
+
+class LeaderLink:
+    def __init__(self, scn, robot_id: int, staleness_limit: float, prediction: bool):
+        spec = LinkSpec.from_scenario(scn, robot_id)
+        self.link = None if spec.ideal else Link(spec, seed=link_seed(scn, robot_id))
+        self.belief = LeaderEstimate(staleness_limit, prediction)
+        self.inbox: collections.deque = collections.deque()    # (rx time, pose), any thread
+        self.newest = None            # newest pose delivered to the estimate (after the link)
+        self.delivered = 0
+
+    def offer(self, pose, rx_t: float) -> None:
+        """Zenoh thread: one leader pose received at clock time ``rx_t``."""
+        self.inbox.append((rx_t, pose))
+
+    def update(self, now: float, t0: float, T: float) -> list:
+        """Loop thread, each tick at clock time ``now``: move what arrived through the
+        link (scenario time = clock - t0) and feed what the link delivers by now into the
+        estimate (sample time = the leader's tick it was estimated at).  Returns the
+        delivered poses."""
+        got = []
+        while self.inbox:
+            rx_t, pose = self.inbox.popleft()
+            if self.link is None:
+                got.append(pose)
+            else:
+                self.link.push(rx_t - t0, pose)
+        if self.link is not None:
+            got.extend(self.link.pop_ready(now - t0))
+        for p in got:
+            kl = math.floor((p.stamp - t0) / T + 1e-9)
+            if self.belief.receive(p.seq, kl * T, State(*p.state)):
+                self.newest = p
+        self.delivered += len(got)
+        return got
+
+    def counters(self) -> dict[str, int]:
+        c = {f"leader_{k}": v for k, v in self.belief.counters.items()}
+        if self.link is not None:
+            c.update(link_sent=self.link.sent, link_dropped=self.link.dropped,
+                     link_duplicated=self.link.duplicated)
+        return c
+
+
+class Rejects:
+    """Per-kind counters of rejected input, one log line per (source, kind)."""
+
+    def __init__(self, prog: str, stream=None):
+        self.prog = prog
+        self.stream = stream
+        self.counts: dict[str, int] = {}
+        self.lock = threading.Lock()
+
+    def reject(self, source: str, kind: str, detail: str = "") -> None:
+        key = f"rej_{source}_{kind}"[:64]
+        with self.lock:
+            n = self.counts.get(key, 0) + 1
+            self.counts[key] = n
+        if n == 1:
+            try:
+                print(f"{self.prog}: rejected {source} input ({kind}): {detail[:160]} "
+                      "(counted; logged once per kind)", file=self.stream or sys.stderr, flush=True)
+            except Exception:
+                pass
+
+    def snapshot(self) -> dict[str, int]:
+        with self.lock:
+            return dict(self.counts)
+
+
+class SafeStop:
+    """Wheel torques that bring (v, w) to zero at STOP_DECEL / STOP_ALPHA."""
+
+    def __init__(self, params, rate_hz: float):
+        self.E = input_matrix(params)
+        self.Einv = input_matrix_inverse(params)
+        self.lim = params.max_wheel_torque
+        self.T = 1.0 / rate_hz
+        self.v = self.w = 0.0
+        self.active = False
+
+    def start(self, v: float, w: float) -> None:
+        self.v, self.w, self.active = float(v), float(w), True
+
+    def step(self, v: float | None = None, w: float | None = None) -> tuple[float, float, bool]:
+        """One tick: (tau_right, tau_left, at_rest).  Pass the measured (v, w) when the
+        encoders still report; without them the model's prediction is used."""
+        if v is not None:
+            self.v, self.w = float(v), float(w)
+        T = self.T
+        a_v = -math.copysign(min(abs(self.v) / T, STOP_DECEL), self.v)
+        a_w = -math.copysign(min(abs(self.w) / T, STOP_ALPHA), self.w)
+        if abs(self.v) < REST and abs(self.w) < REST:
+            a_v = a_w = 0.0
+        tr = self.Einv[0, 0] * a_v + self.Einv[0, 1] * a_w
+        tl = self.Einv[1, 0] * a_v + self.Einv[1, 1] * a_w
+        tr = max(-self.lim, min(self.lim, tr))
+        tl = max(-self.lim, min(self.lim, tl))
+        # what the nominal model says these torques do over one tick
+        self.v += (self.E[0, 0] * tr + self.E[0, 1] * tl) * T
+        self.w += (self.E[1, 0] * tr + self.E[1, 1] * tl) * T
+        return tr, tl, abs(self.v) < REST and abs(self.w) < REST
+
+
+def agent_at(scn, robot_id: int, pose: tuple[float, float, float]) -> Agent:
+    """The robot's control core as if its scenario start pose were ``pose``."""
+    robots = tuple(dataclasses.replace(r, start=tuple(float(x) for x in pose))
+                   if r.id == robot_id else r for r in scn.robots)
+    return Agent.from_scenario(dataclasses.replace(scn, robots=robots), robot_id)
+
+
+def wrap_bus(bus, scn, robot_id: int):
+    """The robot's bus, through a FaultBus if the scenario has CAN faults on its channel."""
+    from protocol.fault_bus import FaultBus, faults_for
+    faults = faults_for(scn, robot_id)
+    if not faults:
+        return bus
+    return FaultBus(bus, faults, seed=link_seed(scn, robot_id) + 7919)
