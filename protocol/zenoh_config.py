@@ -14,6 +14,10 @@ Exact zenoh 1.x (verified with eclipse-zenoh 1.10.2) configuration keys written 
                                            explicit 127.0.0.1 ones), false if gossip=False
     scouting/gossip/multihop               false
     adminspace/enabled                     only when asked (listening_locators needs it)
+    transport/link/tx/lease                LEASE_MS = 800 (zenoh's default is 10000): a
+                                           frozen peer's liveliness tokens and links go
+                                           within 1 s; a killed one's at once (socket closed)
+    transport/link/tx/keep_alive           4 keep-alives per lease (zenoh's default)
     transport/link/protocols               ["tls"] when TLS is configured
     transport/link/tls/root_ca_certificate, listen_certificate, listen_private_key,
         connect_certificate, connect_private_key, enable_mtls, verify_name_on_connect
@@ -39,6 +43,8 @@ DEFAULT_ROUTER_PORT = 7447
 DEFAULT_ROUTER_LISTEN = (f"tcp/{LOOPBACK}:{DEFAULT_ROUTER_PORT}",)
 DEFAULT_PEER_LISTEN = (f"tcp/{LOOPBACK}:0",)
 _PROTOCOLS = ("tcp", "tls", "udp", "quic")
+LEASE_MS = 800              # transport lease: a silent (frozen) peer is dropped within 1 s
+KEEP_ALIVE = 4              # keep-alive messages per lease period
 
 
 # --- endpoints ----------------------------------------------------------------------------
@@ -143,6 +149,8 @@ def config_dict(*, mode: str = "peer", listen: Sequence[str] | None = None,
     _set(d, "scouting/gossip/enabled", bool(gossip))
     _set(d, "scouting/gossip/multihop", False)
     _set(d, "adminspace/enabled", bool(adminspace))
+    _set(d, "transport/link/tx/lease", LEASE_MS)
+    _set(d, "transport/link/tx/keep_alive", KEEP_ALIVE)
     if tls is not None:
         _set(d, "transport/link/protocols", ["tls"])
         _set(d, "transport/link/tls", tls.to_json())
