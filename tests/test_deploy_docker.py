@@ -160,8 +160,13 @@ def test_compose_commands_parse():
 def test_router_config_is_the_project_builder():
     from protocol.zenoh_config import config_dict
     doc = json.loads((DOCKER / "router.json5").read_text())
-    assert doc == config_dict(mode="router", listen=["tcp/0.0.0.0:7447"], gossip=False,
-                              adminspace=True, allow_remote=True)
+    want = config_dict(mode="router", listen=["tcp/0.0.0.0:7447"], gossip=False,
+                       adminspace=True, allow_remote=True)
+    assert doc == want, (
+        "docker/router.json5 is out of date with protocol.zenoh_config; regenerate it with\n"
+        "  python -c 'import json; from protocol.zenoh_config import config_dict; "
+        "print(json.dumps(config_dict(mode=\"router\", listen=[\"tcp/0.0.0.0:7447\"], "
+        "gossip=False, adminspace=True, allow_remote=True), indent=2))' > docker/router.json5")
     assert doc["scouting"]["multicast"] == {"enabled": False, "listen": False}
     import zenoh
     zenoh.Config.from_file(str(DOCKER / "router.json5"))
