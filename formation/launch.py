@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from agents import runtime as _runtime  # noqa: F401  (registers the [zenoh] section)
+
 from .scenario import ScenarioError, load
 
 STOP_WAITS = (1.5, 1.0, 1.0)     # s after SIGINT, SIGTERM, SIGKILL

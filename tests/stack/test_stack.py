@@ -87,10 +87,12 @@ def test_launch_matches_simulate(procs, tmp_path, scenario):
 
 @pytest.mark.slow
 def test_sigint_stops_everything_within_3s(procs, tmp_path):
+    """Ctrl-C mid-run; the scenario asks for a Zenoh router, which must go too."""
     out = tmp_path / "run"
     procs.watch(out)
-    p = procs.start(formation_cmd("launch", "scenarios/paper-static.toml", "--out", out,
-                                  "--speed", SPEED))
+    scn = tmp_path / "static-router.toml"
+    scn.write_text((ROOT / "scenarios/paper-static.toml").read_text() + "\n[zenoh]\nrouter = true\n")
+    p = procs.start(formation_cmd("launch", scn, "--out", out, "--speed", SPEED))
     p.wait_line(lambda l: "processes ready" in l, timeout=90)
     # wait for simulated time to pass 3 s (progress lines carry t=...)
     p.wait_line(lambda l: "t=" in l and float(l.split("t=")[1].split("/")[0]) >= 3.0, timeout=60)
@@ -101,6 +103,8 @@ def test_sigint_stops_everything_within_3s(procs, tmp_path):
     assert rc == 130, p.output()
     assert elapsed < 3.0, f"took {elapsed:.2f} s"
     assert _all_gone(out) == []
+    roles = [q["role"] for q in json.loads((out / "processes.json").read_text())["processes"]]
+    assert sorted(roles) == ["plant", "robot", "robot", "robot", "router"]
     json.loads((out / "processes.json").read_text())
     plant = np.load(out / "plant.npz")
     assert len(plant["t"]) > 100
