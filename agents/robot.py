@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents import runtime
+from agents import faults, runtime
 from agents.estimator import quantised_filter
 from agents.loop import FixedRateLoop
 from formation.core.agent import Agent, State
@@ -49,6 +49,7 @@ from formation.scenario import ScenarioError, load
 from protocol import can_codec as cc
 from protocol import keys
 from protocol.e2e import E2EReceiver, E2EStatus
+from protocol.fault_bus import FaultBus
 from protocol.errors import ProtocolError
 from protocol.messages import LoopStats, Obstacles, Pose, Status
 from protocol.zenoh_config import AliveWatcher, declare_alive
@@ -116,7 +117,18 @@ class Robot:
         self.pub_status = session.declare_publisher(keys.status_key(team, robot_id))
         self.sub_poses = session.declare_subscriber(keys.all_poses_key(team), self._on_pose)
         self.sub_world = session.declare_subscriber(keys.obstacles_key(team), self._on_world)
-        self.belief = LeaderEstimate(scn.follower["staleness_limit"], scn.follower["prediction"])
+        # leader poses through the scenario's impaired [link] into the core's estimate
+        self.leader_link = faults.LeaderLink(scn, robot_id, scn.follower["staleness_limit"],
+                                             scn.follower["prediction"])
+        self.belief: LeaderEstimate = self.leader_link.belief
+        self.rejects = faults.Rejects(f"robot{robot_id}")
+        self.safe_stop = faults.SafeStop(self.params, self.rate)
+        self.held = False                 # the last tick was a feedback hold (safe stop)
+        self.enc_t: float | None = None   # tick time of the newest encoder sample used
+        self.can_rx_t: float | None = None    # clock time of the newest frame of our axes/fix
+        self.pose_bad: str | None = None      # last non-OK E2E status of the fix (since OK)
+        if isinstance(bus, FaultBus):
+            bus.time_fn = lambda: None if self.t0 is None else self.clock.now() - self.t0
         self.leader_watch = (AliveWatcher(session, keys.alive_robot_key(team, self.leader_id))
                              if self.leader_id is not None else None)
         self.token = None
@@ -147,21 +159,28 @@ class Robot:
     def _on_pose(self, sample) -> None:
         try:
             p = Pose.decode(sample.payload)
-        except ProtocolError:
+            if keys.robot_id_from_key(sample.key_expr) != p.robot_id:
+                raise ProtocolError(f"pose of robot {p.robot_id} on key {sample.key_expr}",
+                                    "id_mismatch")
+        except ProtocolError as e:
             self.counters["zenoh_errors"] += 1
+            self.rejects.reject("pose", e.kind, str(e))
             return
         if p.robot_id != self.rid:
             self.poses[p.robot_id] = p
-            if p.robot_id == self.leader_id and self.loop is not None:
+            if p.robot_id == self.leader_id:
                 now = self.clock.now()
-                self.leader_rx_ages.append(self.clock.to_wall(now - p.stamp))
-                self.leader_rx.append((p.seq, now))
+                self.leader_link.offer(p, now)
+                if self.loop is not None:
+                    self.leader_rx_ages.append(self.clock.to_wall(now - p.stamp))
+                    self.leader_rx.append((p.seq, now))
 
     def _on_world(self, sample) -> None:
         try:
             w = Obstacles.decode(sample.payload)
-        except ProtocolError:
+        except ProtocolError as e:
             self.counters["zenoh_errors"] += 1
+            self.rejects.reject("world", e.kind, str(e))
             return
         self.world = w
         if self.t0 is None:
@@ -187,12 +206,16 @@ class Robot:
                     # the fix ends the plant's sensor burst of one tick: commit the
                     # burst's encoder estimates together with it (never mix two ticks)
                     status, _, _, sig = cc.decode_e2e(msg, self.pose_rx, now)
+                    self.can_rx_t = now
                     pend = self.pending
                     if status is E2EStatus.OK:
                         fix = (sig["x"], sig["y"], sig["theta"])
                         counter = int(sig["counter"])
+                        self.pose_bad = None
                     else:
                         self.counters["pose_not_ok"] += 1
+                        self.rejects.reject("fix", status.value, f"localisation fix {status.value}")
+                        self.pose_bad = status.value
                         fix, counter = None, None
                     if self.left in pend and self.right in pend:
                         self.sample = (pend[self.right], pend[self.left], fix, counter)
@@ -203,11 +226,13 @@ class Robot:
                     pend.clear()
                     continue
                 name, node, sig = cc.decode(msg)
-            except ProtocolError:
+            except ProtocolError as e:
                 self.counters["can_errors"] += 1
+                self.rejects.reject("can", e.kind, str(e))
                 continue
             if node not in self.nodes:
                 continue
+            self.can_rx_t = now
             if name == cc.NAME_ENCODER_ESTIMATES:
                 self.pending[node] = (sig["pos_estimate"], sig["vel_estimate"])
             elif name == cc.NAME_HEARTBEAT:
@@ -267,6 +292,7 @@ class Robot:
                 else:
                     f.v, f.w = v, w
                 self.enc_base = (pr, pl)
+                self.enc_t = t
             else:
                 self.counters["stale_encoder_ticks"] += 1
             if fix is not None:
@@ -301,9 +327,27 @@ class Robot:
                            exec_max=s["exec_ms"]["max"] / 1e3)
         try:
             self.pub_status.put(Status(self.rid, self.status_seq, max(now, 0.0), self.mode,
-                                       self.reason[:200], st, dict(self.counters)).encode())
+                                       self.reason[:200], st, self.all_counters()).encode())
         except Exception:
             self.counters["zenoh_errors"] += 1
+
+    def all_counters(self) -> dict[str, int]:
+        """The loop's counters, per-kind rejects, leader link/estimate and CAN faults."""
+        c = dict(self.counters)
+        c.update(self.rejects.snapshot())
+        c.update(self.leader_link.counters())
+        if isinstance(self.bus, FaultBus):
+            c.update({f"can_fault_{k}": v for k, v in self.bus.counts.items()})
+        return c
+
+    def hold_reason(self, now: float) -> str:
+        """Why the fix is missing: nothing at all from the plant, frames failing E2E, or late."""
+        timeout = self.pose_rx.timeout
+        if self.can_rx_t is None or now - self.can_rx_t > timeout:
+            return "feedback silent"
+        if self.pose_bad is not None:
+            return f"pose e2e {self.pose_bad}"
+        return "pose timeout"
 
     def send_can_status(self, done: bool) -> None:
         self.can_counter = (self.can_counter + 1) % 15
@@ -394,6 +438,8 @@ class Robot:
         gc.disable()                      # no collector pauses inside ticks (collected in warm_up)
         self.loop = loop = FixedRateLoop(clock, self.T, t0=self.t0, phase=self.phase)
         loop.k = 0                        # a late first tick runs late, then skips
+        if clock.now() > loop.deadline(1):    # restarted mid-run: join the running grid
+            loop.start_at_or_after(clock.now())
         self.sample_t = None              # scenario time from here on
         self.mode = "run"
         status_every = max(1, int(round(self.rate * clock.speed)))      # ~1 wall second
@@ -404,9 +450,16 @@ class Robot:
         leader_key = keys.alive_robot_key(self.team, leader_id) if leader_id is not None else None
         rec = self.rec
         tick_base = int(round(self.t0 / T))
+        if self.filter.initialised:       # restarted mid-run: join from where we stand
+            x, y, th = self.filter.extrapolated(0.0)
+            sx, sy, sth = self.spec.start
+            if math.hypot(x - sx, y - sy) > 0.05 or abs(math.remainder(th - sth, TWO_PI)) > 0.05:
+                self.agent = faults.agent_at(self.scn, self.rid, (x, y, th))
+                self.counters["joined_midrun"] = 1
+        last_reason = self.reason
 
         def tick(k, deadline):
-            nonlocal last_mode
+            nonlocal last_mode, last_reason
             now = clock.now()
             self.drain_can(now)
             t = k * T
@@ -427,36 +480,54 @@ class Robot:
                     # re-arm (once per heartbeat): clear errors, closed loop again
                     self.counters["watchdog_rearms"] += 1
                     self.send(cc.clear_errors(node))
+                    self.send(cc.set_controller_mode(node, cc.CONTROL_MODE_TORQUE_CONTROL,
+                                                     cc.INPUT_MODE_PASSTHROUGH))
                     self.send(cc.set_axis_state(node, cc.AXIS_STATE_CLOSED_LOOP_CONTROL))
                     self.hb[node] = (0, cc.AXIS_STATE_CLOSED_LOOP_CONTROL, now)
             if self.pose_rx.check(now) is E2EStatus.TIMEOUT:
-                hold = "pose timeout"
+                hold = self.hold_reason(now)
             leader = None
+            leader_why = ""
+            lp = None
             if leader_id is not None:
-                lp = self.poses.get(leader_id)
+                # the leader's poses (each its estimate at its tick) through the link into
+                # the core's leader estimate (seq order, prediction to our tick, staleness)
+                self.leader_link.update(now, self.t0, T)
+                lp = self.leader_link.newest
                 if lp is not None:
                     age = now - lp.stamp
                     self.leader_ages.append(clock.to_wall(age))
                     if k < self.n_rec:
                         rec["leader_age"][k] = clock.to_wall(age)
-                    # the leader's pose is its estimate at its tick kl: feed the core's
-                    # leader estimate (seq order, prediction to our tick, staleness stop)
-                    kl = math.floor((lp.stamp - self.t0) / T)
-                    self.belief.receive(lp.seq, kl * T, State(*lp.state))
-                if self.leader_watch.is_alive(leader_key):
+                if not self.leader_watch.is_alive(leader_key):
+                    leader_why = "leader lost (liveliness)"
+                else:
                     leader = self.belief.estimate(t)
+                    if leader is None:
+                        leader_why = ("leader stale" if self.belief.state is not None
+                                      else "leader pose missing")
                 if leader is None:
                     self.counters["leader_missing"] += 1
             if hold is not None:
+                # own feedback gone or failing E2E: brake to rest on the nominal model
+                # (measured v, w while the encoders still report), zero torque at rest
                 self.counters["hold_ticks"] += 1
+                if not self.held:
+                    self.safe_stop.start(own.v, own.w)
+                    self.held = True
+                fresh = self.enc_t == t
+                tr, tl, _ = self.safe_stop.step(own.v if fresh else None, own.w if fresh else None)
                 self.mode, self.reason = "hold", hold
-                self.send_torque(0.0, 0.0)
+                self.send_torque(tr, tl)
                 self.publish_pose(now, own)
                 if k < self.n_rec:
                     rec["t"][k] = t
-                    rec["tau_right"][k] = rec["tau_left"][k] = 0.0
+                    rec["tau_right"][k], rec["tau_left"][k] = tr, tl
                     rec["mode"][k] = MODE_CODES["hold"]
             else:
+                if self.held:                 # back from a hold: no reference jump
+                    self.held = False
+                    self.agent.last_t = t - T
                 w_ = self.world
                 dtw = t - w_.t
                 obstacles = (np.asarray(w_.centers, float).reshape(-1, 2)
@@ -467,8 +538,9 @@ class Robot:
                               if others else np.zeros((0, 2)))
                 cmd = self.agent.step(t, own, leader, obstacles, neighbours)
                 self.send_torque(cmd.tau_right, cmd.tau_left)
-                self.mode = "done" if cmd.done else "run"
-                self.reason = "" if leader_id is None or leader is not None else "leader lost/stale"
+                # a follower without a usable leader runs the core's controlled stop
+                self.mode = "done" if cmd.done else ("hold" if leader_why else "run")
+                self.reason = leader_why
                 self.publish_pose(now, own)
                 if k < self.n_rec:
                     r = cmd.ref
@@ -486,9 +558,9 @@ class Robot:
                 self.leader_e2e.append(clock.to_wall(self.torque_sent - lp.stamp))
             if k % can_status_every == 0:
                 self.send_can_status(self.mode == "done")
-            if k % status_every == 0 or self.mode != last_mode:
+            if k % status_every == 0 or self.mode != last_mode or self.reason != last_reason:
                 self.publish_status(now)
-                last_mode = self.mode
+                last_mode, last_reason = self.mode, self.reason
 
         try:
             loop.run(tick, self.stop)
@@ -502,7 +574,7 @@ class Robot:
         out = {"process": f"robot{self.rid}", "role": self.spec.role, "robot": self.rid,
                "clock": self.clock.describe(), "rate_hz": self.rate,
                "phase_ms": self.clock.to_wall(self.phase) * 1e3,
-               "exit": self.exit_reason, "counters": dict(self.counters),
+               "exit": self.exit_reason, "counters": self.all_counters(),
                "pose_rx": {s.value: n for s, n in self.pose_rx.counts.items()}}
         if self.loop is not None:
             out["loop"] = self.loop.stats.summary()
@@ -592,6 +664,7 @@ def run(args) -> int:
     clock = runtime.make_clock(args)
     team = runtime.team_name(scn, args.team)
     bus = runtime.open_can(args.can_interface, args.id, args.can_prefix, **runtime.can_options(args))
+    bus = faults.wrap_bus(bus, scn, args.id)      # the scenario's [[can_faults]], if any
     try:
         session = runtime.open_zenoh_from_args(args)
     except BaseException:

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from agents import runtime
+from agents.faults import Rejects
 from formation.core.dynamics import Plant, wheel_speeds
 from formation.core.params import RobotParams
 from formation.core.world import Obstacles as World
@@ -92,6 +93,7 @@ class PlantProcess:
         self.counters = {"can_rx": 0, "can_tx": 0, "can_errors": 0, "decode_errors": 0,
                          "foreign_frames": 0, "robot_status_rx": 0, "watchdog_trips": 0, "estops": 0,
                          "sensor_late": 0, "wakes": 0, "physics_steps": 0}
+        self.rejects = Rejects("plant")              # bad frames per kind, logged once per kind
         self.t0: float | None = None
         self.t_phys: float | None = None                # clock time the physics state is at
         self.j_phys = 0                                 # physics steps done since t0
@@ -122,8 +124,9 @@ class PlantProcess:
         self.counters["can_rx"] += 1
         try:
             name, node, sig = cc.decode(msg)
-        except ProtocolError:
+        except ProtocolError as e:
             self.counters["decode_errors"] += 1
+            self.rejects.reject(f"can{rid}", e.kind, str(e))
             return
         if name in (cc.NAME_ROBOT_STATUS, cc.NAME_POSE):
             self.counters["robot_status_rx"] += 1          # the robot's own status frames
@@ -323,7 +326,7 @@ class PlantProcess:
                 "physics_rate_hz": 1.0 / self.h, "t0": self.t0,
                 "ticks_recorded": int(self.rec_k + 1),
                 "sensor_latency_ms": runtime.percentiles(lat),
-                "counters": dict(self.counters),
+                "counters": dict(self.counters), "rejects": self.rejects.snapshot(),
                 "watchdog_trips_per_axis": {str(n): a.watchdog_trips for n, a in self.axes.items()}}
 
     def write_files(self) -> None:
