@@ -80,9 +80,10 @@ class Child:
 
     def tail(self, n: int = LOG_TAIL) -> list[str]:
         try:
-            self.log.flush()
+            if not self.log.closed:
+                self.log.flush()
             lines = self.log_path.read_text(errors="replace").splitlines()
-        except OSError:
+        except (OSError, ValueError):
             return []
         return lines[-n:]
 

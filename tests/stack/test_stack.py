@@ -212,3 +212,42 @@ def test_cli_mistakes_are_one_line_exit_2(tmp_path):
         r = subprocess.run(formation_cmd(*args), cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert r.returncode == 2, (args, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+
+
+def _wait_gone(pids, timeout: float) -> list[int]:
+    deadline = time.monotonic() + timeout
+    alive = list(pids)
+    while alive and time.monotonic() < deadline:
+        alive = [p for p in alive if pid_alive(p)]
+        if alive:
+            time.sleep(0.05)            # polling pid state: the event is "process gone"
+    return alive
+
+
+@pytest.mark.slow
+def test_a_dead_robot_fails_the_run_with_its_log(procs, tmp_path):
+    out = tmp_path / "run"
+    procs.watch(out)
+    p = procs.start(formation_cmd("launch", "scenarios/paper-static.toml", "--out", out,
+                                  "--speed", SPEED, "--no-figures"))
+    p.wait_line(lambda l: "processes ready" in l, timeout=90)
+    info = json.loads((out / "processes.json").read_text())["processes"]
+    victim = next(q for q in info if q["role"] == "robot" and q["robot"] == 2)
+    os.kill(victim["pid"], signal.SIGKILL)
+    rc = p.wait(timeout=30)
+    assert rc == 1
+    assert "robot2" in p.output() and "READY robot 2" in p.output()    # its last log lines
+    assert _all_gone(out) == []
+
+
+@pytest.mark.slow
+def test_no_child_outlives_a_killed_launcher(procs, tmp_path):
+    out = tmp_path / "run"
+    procs.watch(out)
+    p = procs.start(formation_cmd("launch", "scenarios/paper-static.toml", "--out", out,
+                                  "--speed", SPEED, "--no-figures"))
+    p.wait_line(lambda l: "processes ready" in l, timeout=90)
+    pids = [q["pid"] for q in json.loads((out / "processes.json").read_text())["processes"]]
+    os.kill(p.pid, signal.SIGKILL)                 # no chance to clean up: PDEATHSIG does
+    p.wait(timeout=10)
+    assert _wait_gone(pids, 10.0) == []
