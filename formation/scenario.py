@@ -84,6 +84,9 @@ SECTIONS: dict[str, dict[str, tuple[str, Any]]] = {
         "staleness_limit": ("float+", 0.5),    # s: older leader pose -> controlled stop
         "prediction": ("bool", True),          # predict the leader's pose to "now"
     },
+    "zenoh": {
+        "router": ("bool", False),             # launch starts a Zenoh router; all connect to it
+    },
     "link": {                                   # impairment of every Zenoh pose link
         "latency": ("float0", 0.0),            # s, mean one-way
         "jitter": ("float0", 0.0),             # s, standard deviation

@@ -39,6 +39,23 @@ class Command(NamedTuple):
     done: bool
 
 
+def formation_offsets(scn, robot_id: int) -> list[tuple[float, float]]:
+    """Slot offsets of every robot that follows ``robot_id`` (directly or down a chain),
+    in its frame, with the formation at rest (each follower heading like its leader)."""
+    out: list[tuple[float, float]] = []
+
+    def walk(rid: int, ox: float, oy: float) -> None:
+        for r in scn.robots:
+            if r.role == "follower" and r.leader == rid:
+                x = ox + r.separation * math.cos(r.bearing)
+                y = oy + r.separation * math.sin(r.bearing)
+                out.append((x, y))
+                walk(r.id, x, y)
+
+    walk(robot_id, 0.0, 0.0)
+    return out
+
+
 class Agent:
     def __init__(self, spec, params: RobotParams, control: dict, planner_cfg: dict,
                  follower_cfg: dict, leader_clearance: float = 0.0,
@@ -58,7 +75,7 @@ class Agent:
         else:
             self.planner = FollowerPlanner(spec.start, spec.separation, spec.bearing,
                                            follower_cfg, params.body_radius,
-                                           params.castor_offset)
+                                           params.castor_offset, reach=leader_reach)
         self.smc = SlidingModeController(params, control["beta"], control["k_v"],
                                          control["k_w"], control["epsilon"],
                                          control["switching"], control["anti_windup"])
@@ -67,13 +84,11 @@ class Agent:
     @classmethod
     def from_scenario(cls, scn, robot_id: int) -> "Agent":
         spec = scn.robot_by_id(robot_id)
-        # the leader keeps room for its formation: the lateral reach of its slots
-        # and turns no faster than its followers' slots can be followed
-        lateral = reach = 0.0
-        for r in scn.robots:
-            if r.role == "follower" and r.leader == spec.id:
-                lateral = max(lateral, abs(r.separation * math.sin(r.bearing)))
-                reach = max(reach, r.separation)
+        # a leader keeps room for its formation (the lateral reach of every slot below it)
+        # and turns no faster than the farthest of those slots can be followed
+        offsets = formation_offsets(scn, spec.id)
+        lateral = max((abs(dy) for _, dy in offsets), default=0.0)
+        reach = max((math.hypot(dx, dy) for dx, dy in offsets), default=0.0)
         return cls(spec, RobotParams.nominal(scn), scn.control, scn.planner, scn.follower,
                    leader_clearance=lateral if spec.role == "leader" else 0.0,
                    leader_reach=reach)

@@ -46,7 +46,9 @@ def slot_velocity(thl, vl, wl, separation, bearing, d=0.0):
 
 class FollowerPlanner:
     def __init__(self, start, separation: float, bearing: float, cfg: dict,
-                 body_radius: float, castor_offset: float = 0.0):
+                 body_radius: float, castor_offset: float = 0.0, reach: float = 0.0):
+        """``reach``: the farthest slot of the robots that follow this one (chains); a
+        follower that leads others limits its own turning like a leader does."""
         self.x, self.y, self.theta = (float(v) for v in start)
         self.v = self.w = 0.0
         self.l, self.psi, self.d = separation, bearing, castor_offset
@@ -56,6 +58,10 @@ class FollowerPlanner:
         self.max_turn_rate = cfg["max_turn_rate"]
         self.max_accel = cfg["max_accel"]
         self.body = body_radius
+        self.reach = reach
+        self.angular_accel = ANGULAR_ACCEL
+        if reach > 0:
+            self.angular_accel = min(ANGULAR_ACCEL, 2.0 * cfg["max_accel"] / reach)
         self.filtered = False        # the safety filter changed u on the last tick
         self.slot_xy = slot_point(0.0, 0.0, 0.0, 0.0, 0.0)
 
@@ -137,8 +143,8 @@ class FollowerPlanner:
             heading = math.atan2(uy, ux)
             err = wrap(heading - self.theta)
             # turn toward u no faster than the angular-acceleration limit can brake
-            turn = math.copysign(min(K_THETA * abs(err), math.sqrt(1.6 * ANGULAR_ACCEL * abs(err))),
-                                 err)
+            turn = math.copysign(min(K_THETA * abs(err),
+                                     math.sqrt(1.6 * self.angular_accel * abs(err))), err)
             if math.cos(err) > 0.0:
                 v_des = ux * ct + uy * st                    # eq. (11), k_p = 1
                 w_des = motion[4] + turn
@@ -154,10 +160,12 @@ class FollowerPlanner:
 
     def _advance(self, v_des: float, w_des: float, dt: float):
         w_max = self.max_turn_rate
+        if self.reach > 0:      # keep the slots of our own followers followable
+            w_max = min(w_max, max(0.5, (self.max_speed - self.v) / self.reach))
         v_des = min(self.max_speed, max(0.0, v_des))
         w_des = min(w_max, max(-w_max, w_des))
         dv = self.max_accel * dt
-        dw = ANGULAR_ACCEL * dt
+        dw = self.angular_accel * dt
         self.v += min(dv, max(-dv, v_des - self.v))
         self.w += min(dw, max(-dw, w_des - self.w))
         th_mid = self.theta + 0.5 * self.w * dt

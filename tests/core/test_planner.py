@@ -74,3 +74,16 @@ def test_moving_obstacle_repels_from_closest_approach():
     ux_moving, _ = p.field((c, r, v))
     ux_static, _ = p.field((c, r, np.zeros_like(v)))
     assert ux_moving < ux_static
+
+
+def test_formation_offsets_follow_chains():
+    from pathlib import Path
+    from formation.core.agent import formation_offsets
+    from formation.scenario import load
+    scn = load(Path(__file__).resolve().parents[2] / "scenarios" / "chain-5.toml")
+    offsets = sorted(formation_offsets(scn, 1))
+    s = math.sqrt(2.0)
+    expected = sorted([(-s, -s), (-s, s), (-s - 1.5, -s), (-s - 1.5, s)])
+    assert np.allclose(offsets, expected, atol=1e-6)
+    assert np.allclose(formation_offsets(scn, 2), [(-1.5, 0.0)], atol=1e-9)
+    assert formation_offsets(scn, 4) == []
