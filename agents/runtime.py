@@ -35,11 +35,6 @@ from pathlib import Path
 from typing import Any
 
 from formation.clock import from_args
-from formation.scenario import SECTIONS
-
-# [zenoh] router = true: the launcher starts a Zenoh router process and every process
-# connects to it (instead of to the launcher's own listening endpoint).
-SECTIONS.setdefault("zenoh", {"router": ("bool", False)})
 
 
 def add_common_args(ap: argparse.ArgumentParser) -> None:
