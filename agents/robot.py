@@ -404,6 +404,7 @@ class Robot:
             if self.stop():
                 return True
             return (phase["state"] == "armed" and self.t0 is not None
+                    and self.filter.initialised          # a restart mid-run knows where it is
                     and clock.now() >= self.t0 + self.phase - self.T)
 
         FixedRateLoop(clock, self.T, t0=clock.now()).run(tick, done)

@@ -1,0 +1,199 @@
+"""Process faults driven from the test on real processes: SIGKILL, SIGSTOP/SIGCONT,
+restart.  Each case asserts zero collisions and the specific recovery with numbers
+(printed with -s).  Scenario: paper-static, the fault at t = 3 s (formation at speed on
+its way to the first obstacle, which a coasting robot would reach only after ~10 s)."""
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from fault_helpers import (SPEED, Stack, first_time, formation_error, safety, scenario,
+                           settled_time)
+from protocol import can_codec as cc
+
+pytestmark = pytest.mark.slow
+FAULT_T = 3.0
+EARLY_T = 0.2               # leader still accelerating: a coasting follower falls behind
+REST = 0.02                 # m/s, rad/s
+T_WALL = 0.01 / SPEED       # one control period, wall
+
+
+@pytest.fixture
+def stack(procs, tmp_path):
+    made = []
+
+    def make(extra="", duration=40.0):
+        s = Stack(procs, tmp_path, scenario(tmp_path, extra, duration))
+        made.append(s)
+        return s
+    yield make
+    for s in made:
+        s.stop()
+        s.close()
+
+
+def _s(t, ref):
+    return "never" if t is None else f"{t - ref:.2f}"
+
+
+def _at_rest(state, i):
+    return (np.abs(state[:, i, 3]) < REST) & (np.abs(state[:, i, 4]) < REST)
+
+
+def test_leader_killed_followers_stop_safely(stack):
+    s = stack()
+    s.start(run_until=FAULT_T)
+    sent = s.signal(1, signal.SIGKILL)
+    detect = {}
+    for rid in (2, 3):
+        mono, st = s.wait_status(rid, lambda st: st.reason == "leader lost (liveliness)",
+                                 timeout=5, after=sent)
+        assert st.mode == "hold"
+        detect[rid] = mono - sent
+    t_kill = s.scn_time(sent)
+    s.wait_time(t_kill + 4.0, timeout=4.0 / SPEED + 10)
+    rcs = s.stop()
+    assert rcs["robot2"] == 0 and rcs["robot3"] == 0 and rcs["plant"] == 0, rcs
+    t, state, tau, ids = s.plant_record()
+    stop = {rid: settled_time(t, _at_rest(state, ids.index(rid)), t_kill) - t_kill for rid in (2, 3)}
+    sf = safety(s.scn, state)
+    print(f"\nleader SIGKILL: followers detect after {detect[2] * 1e3:.0f} / {detect[3] * 1e3:.0f} ms "
+          f"(wall), at rest {stop[2]:.2f} / {stop[3]:.2f} s after the kill; {sf}")
+    for rid in (2, 3):
+        assert detect[rid] <= 0.05 + T_WALL, detect       # liveliness: 50 ms + one tick
+        assert stop[rid] <= 2.0, stop                     # controlled stop from ~0.5 m/s
+    assert sf["collisions"] == 0 and sf["min_robot_gap"] > 0.1
+
+
+def test_leader_frozen_followers_stop_and_rejoin(stack):
+    s = stack()
+    s.start(run_until=FAULT_T)
+    sent = s.signal(1, signal.SIGSTOP)
+    try:
+        stale = {rid: s.wait_status(rid, lambda st: st.reason == "leader stale", 5, sent)[0] - sent
+                 for rid in (2, 3)}
+        lost = {rid: s.wait_status(rid, lambda st: st.reason == "leader lost (liveliness)", 5,
+                                   sent)[0] - sent for rid in (2, 3)}
+        t_stop = s.scn_time(sent)
+        s.wait_time(t_stop + 2.5, timeout=2.5 / SPEED + 10)
+    finally:
+        cont = s.signal(1, signal.SIGCONT)
+    back = {rid: s.wait_status(rid, lambda st: st.mode == "run" and st.reason == "", 20, cont)[0] - cont
+            for rid in (2, 3)}
+    t_cont = s.scn_time(cont)
+    s.wait_time(t_cont + 10.0, timeout=10.0 / SPEED + 10)
+    rcs = s.stop()
+    assert set(rcs.values()) == {0}, rcs
+    t, state, tau, ids = s.plant_record()
+    sf = safety(s.scn, state)
+    fe = formation_error(s.scn, state, ids)
+    rejoin = {rid: first_time(t, fe[rid] < 0.1, t_cont) for rid in (2, 3)}
+    gap = {rid: float(fe[rid][np.searchsorted(t, t_cont)]) for rid in (2, 3)}
+    print(f"\nleader SIGSTOP: followers stale after {stale[2]:.3f}/{stale[3]:.3f} s, token gone after "
+          f"{lost[2]:.3f}/{lost[3]:.3f} s (wall); after SIGCONT running again after "
+          f"{back[2]:.2f}/{back[3]:.2f} s wall, slot error at SIGCONT {gap[2]:.2f}/{gap[3]:.2f} m, in slot "
+          f"(< 0.1 m) {_s(rejoin[2], t_cont)}/{_s(rejoin[3], t_cont)} s after; {sf}")
+    limit = s.scn.follower["staleness_limit"] / SPEED
+    for rid in (2, 3):
+        assert stale[rid] <= limit + 0.1, stale           # staleness limit (+ tick, transport)
+        assert lost[rid] <= 1.0 + T_WALL, lost            # zenoh lease 0.8 s: within 1 s
+        assert rejoin[rid] is not None and rejoin[rid] - t_cont <= 8.0, rejoin
+    assert sf["collisions"] == 0
+
+
+def test_follower_frozen_watchdog_zeroes_its_torque_then_it_rearms(stack):
+    from agents.runtime import open_can
+    s = stack()
+    s.start(run_until=EARLY_T)
+    bus = open_can("auto", 2, s.prefix)
+    left, right = cc.axis_nodes(2)
+    try:
+        sent = s.signal(2, signal.SIGSTOP)
+        last_torque = None
+        tripped = None
+        deadline = time.monotonic() + 5
+        try:
+            while time.monotonic() < deadline and tripped is None:
+                msg = bus.recv(0.05)
+                if msg is None:
+                    continue
+                mono = time.monotonic()
+                try:
+                    name, node, sig = cc.decode(msg)
+                except Exception:
+                    continue
+                if name == cc.NAME_SET_INPUT_TORQUE and node == right:
+                    last_torque = mono
+                elif (name == cc.NAME_HEARTBEAT and node == right
+                      and sig["axis_error"] & cc.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED):
+                    tripped = mono
+            assert tripped is not None, "no watchdog trip within 5 s"
+            t_freeze = s.scn_time(sent)
+            s.wait_time(s.scn_time(tripped) + 1.0, timeout=10)
+        finally:
+            cont = s.signal(2, signal.SIGCONT)
+    finally:
+        bus.shutdown()
+    back = s.wait_status(2, lambda st: st.mode == "run" and st.counters.get("watchdog_rearms", 0) >= 1,
+                         20, cont)[0] - cont
+    t_cont = s.scn_time(cont)
+    s.wait_time(t_cont + 8.0, timeout=8.0 / SPEED + 10)
+    rcs = s.stop()
+    assert set(rcs.values()) == {0}, rcs
+    t, state, tau, ids = s.plant_record()
+    i = ids.index(2)
+    wd = s.scn.plant["watchdog_timeout"]
+    t_last = s.scn_time(last_torque) if last_torque is not None else t_freeze
+    zero = np.all(tau[:, i] == 0.0, axis=1)
+    t_zero = first_time(t, zero, t_last)                 # first tick the plant applies zero
+    frozen = (t > t_last + wd + 2 * s.T) & (t < t_cont)
+    fe = formation_error(s.scn, state, ids)
+    rejoin = first_time(t, fe[2] < 0.1, t_cont)
+    gap = float(fe[2][np.searchsorted(t, t_cont)])
+    sf = safety(s.scn, state)
+    tp = s.timing("plant")
+    print(f"\nfollower SIGSTOP: last torque frame {t_last - t_freeze:+.3f} s from SIGSTOP, plant torque "
+          f"zero {t_zero - t_last:.3f} s after it (watchdog {wd} s), trip seen on CAN "
+          f"{tripped - (last_torque or sent):.3f} s wall after it; after SIGCONT running again in "
+          f"{back:.2f} s wall, slot error then {gap:.2f} m, in slot (< 0.1 m) {_s(rejoin, t_cont)} s after; "
+          f"plant watchdog trips "
+          f"{tp['counters']['watchdog_trips']}; {sf}")
+    assert t_zero - t_last <= wd + 2 * s.T                # within the watchdog timeout (+ tick)
+    assert np.all(zero[frozen])                           # and stays zero while frozen
+    assert tp["counters"]["watchdog_trips"] >= 2          # both axes
+    assert gap > 0.1
+    assert rejoin is not None and rejoin - t_cont <= 8.0
+    assert sf["collisions"] == 0
+
+
+def test_follower_killed_and_restarted_rearms_and_rejoins(stack):
+    s = stack()
+    s.start(run_until=EARLY_T)
+    killed = s.signal(3, signal.SIGKILL)
+    assert s.alive.wait(s.alive_key(3), False, timeout=2)
+    t_kill = s.scn_time(killed)
+    s.wait_time(t_kill + 2.0, timeout=2.0 / SPEED + 10)      # dead for 2 s, coasting
+    s.start_robot(3)                                      # READY robot 3: axes re-armed
+    ready = time.monotonic()
+    t_ready = s.scn_time(ready)
+    mono, st = s.wait_status(3, lambda st: st.mode == "run", 20, ready)
+    assert st.counters.get("joined_midrun") == 1 and st.counters.get("watchdog_rearms", 0) == 0
+    s.wait_time(t_ready + 10.0, timeout=10.0 / SPEED + 10)
+    rcs = s.stop()
+    assert set(rcs.values()) == {0}, rcs
+    t, state, tau, ids = s.plant_record()
+    fe = formation_error(s.scn, state, ids)
+    rejoin = first_time(t, fe[3] < 0.1, t_ready)
+    gap = float(fe[3][np.searchsorted(t, t_ready)])
+    sf = safety(s.scn, state)
+    tp = s.timing("plant")
+    print(f"\nfollower SIGKILL + restart: down {t_ready - t_kill:.2f} s (restart to READY), slot error "
+          f"at READY {gap:.2f} m, in slot (< 0.1 m) "
+          f"{_s(rejoin, t_ready)} s after READY; plant watchdog trips {tp['counters']['watchdog_trips']}; "
+          f"{sf}")
+    assert gap > 0.2                                      # it had really fallen behind
+    assert rejoin is not None and rejoin - t_ready <= 8.0
+    assert tp["counters"]["watchdog_trips"] >= 2          # its axes tripped while it was dead
+    assert sf["collisions"] == 0
