@@ -19,6 +19,10 @@ CAN: the UDP fallback bus bound to each namespace's ``eth0`` and address, TTL 1,
 robot's channel reaches the plant across the bridge.  No address of the machine's own
 interfaces is used: the 10.77.6.0/24 addresses exist only inside these namespaces.
 
+Scheduling as the launcher's: plant and robots SCHED_FIFO (formation.launch.RT_PLANT /
+RT_ROBOT); the router too (``chrt``, the robots' priority: every sample crosses it, and
+a router host runs nothing else); the observer normal.
+
 Outcome checked (the same as on loopback): leader reaches its goal, zero collisions,
 each follower's formation error within the loopback run's bounds (rms within 1.5x, worst
 instant within 2x + 5 cm).  The loopback run is ``formation launch --router`` at the same
@@ -301,6 +305,7 @@ def run_multihost(lan: Lan, out: Path, secure: bool) -> dict:
     cfg.write_text(json.dumps(doc, indent=2))
     epoch = time.monotonic()       # CLOCK_MONOTONIC is shared by all network namespaces
     py = sys.executable
+    from formation.launch import RT_PLANT, RT_ROBOT   # the launcher's SCHED_FIFO priorities
     common = ["--speed", repr(SPEED), "--epoch", repr(epoch), "--team", team, "--out", str(out),
               "--zenoh-mode", "client", "--allow-remote", "--connect", router_ep,
               "--can-interface", "formation_udp", "--can-ifname", "eth0", "--can-ttl", "1"]
@@ -311,8 +316,11 @@ def run_multihost(lan: Lan, out: Path, secure: bool) -> dict:
     procs: list[Proc] = []
     robots: list[Proc] = []
     try:
+        # the router host runs nothing else: give its process the robots' priority, or
+        # SCHED_FIFO robots and plant starve it on a small machine (poses queue up in it)
+        chrt = ["chrt", "-f", str(RT_ROBOT)] if shutil.which("chrt") else []
         router = Proc("router", lan.ns("router"),
-                      [py, "-m", "protocol.zenoh_config", "router", "--config", str(cfg)], logs)
+                      [*chrt, py, "-m", "protocol.zenoh_config", "router", "--config", str(cfg)], logs)
         procs.append(router)
         ready = router.wait_line("READY", READY_WAIT)
         assert router_ep in ready, ready
@@ -323,14 +331,15 @@ def run_multihost(lan: Lan, out: Path, secure: bool) -> dict:
         procs.append(obs)
         plant = Proc("plant", lan.ns("plant"),
                      [py, "-m", "plant.process", str(SCENARIO), *common,
-                      "--can-local-address", lan.hosts["plant"], *tls.get(zc.PLANT_CN, [])], logs)
+                      "--can-local-address", lan.hosts["plant"], "--rt-priority", str(RT_PLANT),
+                      *tls.get(zc.PLANT_CN, [])], logs)
         procs.append(plant)
         plant.wait_line("READY plant", READY_WAIT)
         t_start = time.monotonic()
         for rid in ids:
             r = Proc(f"robot{rid}", lan.ns(f"r{rid}"),
                      [py, "-m", "agents.robot", str(SCENARIO), "--id", str(rid), *common,
-                      "--can-local-address", lan.hosts[f"r{rid}"],
+                      "--can-local-address", lan.hosts[f"r{rid}"], "--rt-priority", str(RT_ROBOT),
                       *tls.get(zc.robot_cn(rid), [])], logs)
             procs.append(r)
             robots.append(r)
