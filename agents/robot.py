@@ -62,6 +62,7 @@ ARM_TIMEOUT = 10.0          # wall s to see heartbeats and a closed-loop confirm
 ARM_RETRY = 0.5             # wall s between re-sent arming requests
 POSE_TIMEOUT_TICKS = 10     # E2E timeout of the localisation fix, in control periods
 FATAL_AXIS_ERRORS = cc.AXIS_ERROR_ESTOP_REQUESTED
+ENCODER_JUMP = 0.5          # m or rad of wheel travel between two bursts: not motion, a reset
 MODE_CODES = {"arming": 0, "run": 1, "hold": 2, "done": 3, "fault": 4, "stopping": 5}
 CAN_MODE = {"arming": cc.MODE_WAITING, "run": cc.MODE_RUNNING, "hold": cc.MODE_WAITING,
             "done": cc.MODE_DONE, "fault": cc.MODE_FAULT, "stopping": cc.MODE_WAITING}
@@ -288,7 +289,13 @@ class Robot:
                 if self.enc_base is not None:
                     ds, dth = body_velocity(pr - self.enc_base[0], pl - self.enc_base[1],
                                             self.params)
-                    f.advance(ds, dth, v, w)
+                    if abs(ds) > ENCODER_JUMP or abs(dth) > ENCODER_JUMP:
+                        # the counts restarted (a rebooted axis, e.g. a restarted plant):
+                        # re-base the odometry here, the fixes place the robot
+                        self.counters["encoder_jumps"] = self.counters.get("encoder_jumps", 0) + 1
+                        f.v, f.w = v, w
+                    else:
+                        f.advance(ds, dth, v, w)
                 else:
                     f.v, f.w = v, w
                 self.enc_base = (pr, pl)
@@ -526,9 +533,10 @@ class Robot:
                     rec["tau_right"][k], rec["tau_left"][k] = tr, tl
                     rec["mode"][k] = MODE_CODES["hold"]
             else:
-                if self.held:                 # back from a hold: no reference jump
-                    self.held = False
-                    self.agent.last_t = t - T
+                if self.held:                 # back from a feedback hold: the robot may have
+                    self.held = False         # moved unseen (coasted): go on from where it is
+                    self.agent = faults.agent_at(self.scn, self.rid, (own.x, own.y, own.theta))
+                    self.counters["reseeds"] = self.counters.get("reseeds", 0) + 1
                 w_ = self.world
                 dtw = t - w_.t
                 obstacles = (np.asarray(w_.centers, float).reshape(-1, 2)

@@ -43,6 +43,7 @@ from formation.core.dynamics import Plant, wheel_speeds
 from formation.core.params import RobotParams
 from formation.core.world import Obstacles as World
 from formation.scenario import ScenarioError, load
+from plant import checkpoint
 from plant.axis import Axis
 from plant.localisation import Localisation
 from protocol import can_codec as cc
@@ -252,6 +253,7 @@ class PlantProcess:
     def publish_truth(self, now: float) -> None:
         t = (self.t_phys - self.t0) if self.t_phys is not None else 0.0
         self.truth_seq += 1
+        checkpoint.save(self)                 # the world survives a plant restart (--resume)
         try:
             self.pub_truth.put(Truth(self.truth_seq, max(now, 0.0), t, tuple(self.ids),
                                      self.plant.state.tolist()).encode())
@@ -269,8 +271,8 @@ class PlantProcess:
         tick = math.ceil(now / T)                       # integer index on the clock grid
         next_tick = tick * T
         next_hb = now
-        next_world = math.inf
-        next_truth = math.inf
+        next_world = math.inf if self.t0 is None else now      # resumed: t0 known
+        next_truth = math.inf if self.t0 is None else now
         fds = list(self.fd_bus)
         while not self.stop():
             nxt = min(next_tick, next_hb, next_world, next_truth)
@@ -352,6 +354,9 @@ class PlantProcess:
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     runtime.add_common_args(ap)
+    ap.add_argument("--resume", action="store_true",
+                    help="restart: go on from <out>/plant-checkpoint.json (the world as the "
+                    "killed plant left it) instead of the start poses; axes boot IDLE")
 
 
 def run(args) -> int:
@@ -378,6 +383,8 @@ def run(args) -> int:
         runtime.log("plant", f"error: cannot open buses/session: {e}")
         return 1
     proc = PlantProcess(scn, clock, buses, session, team, args.out, stop=stop)
+    if args.resume and not checkpoint.restore(proc):
+        runtime.log("plant", "--resume: no usable checkpoint, starting afresh")
     try:
         proc.run()
     finally:

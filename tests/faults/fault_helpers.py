@@ -157,9 +157,9 @@ class Stack:
                 self.cond.wait(rest)
 
     # --- processes -----------------------------------------------------------------------
-    def start_plant(self):
+    def start_plant(self, *extra):
         rt = ["--rt-priority", "30"] if RT else []
-        self.plant = self.procs.start(formation_cmd("plant", self.scn_path, *self.common, *rt))
+        self.plant = self.procs.start(formation_cmd("plant", self.scn_path, *self.common, *rt, *extra))
         self.plant.wait_line(lambda l: l.startswith("READY plant"), timeout=60)
         return self.plant
 
@@ -238,13 +238,16 @@ def safety(scn, state: np.ndarray) -> dict:
     d = np.full(xy.shape[0], np.inf)
     for i in range(n):
         for j in range(i + 1, n):
-            d = np.minimum(d, np.hypot(*(xy[:, i] - xy[:, j]).T))
+            d = np.fmin(d, np.hypot(*(xy[:, i] - xy[:, j]).T))
+    d[np.isnan(xy).any(axis=(1, 2))] = np.nan
     robot_gap = d - 2 * body
     clear = np.full(xy.shape[0], np.inf)
     for o in scn.obstacles:
         cx, cy = o.center
         for i in range(n):
             clear = np.minimum(clear, np.hypot(xy[:, i, 0] - cx, xy[:, i, 1] - cy) - o.radius - body)
+    keep = np.isfinite(robot_gap)                       # a resumed plant's record starts later
+    robot_gap, clear = robot_gap[keep], clear[keep]
     hits = (robot_gap < 0) | (clear < 0)
     events = int(hits[0]) + int(np.count_nonzero(hits[1:] & ~hits[:-1]))
     return {"collisions": events, "min_robot_gap": float(robot_gap.min()),

@@ -197,3 +197,59 @@ def test_follower_killed_and_restarted_rearms_and_rejoins(stack):
     assert rejoin is not None and rejoin - t_ready <= 8.0
     assert tp["counters"]["watchdog_trips"] >= 2          # its axes tripped while it was dead
     assert sf["collisions"] == 0
+
+
+def test_plant_killed_and_restarted_is_rearmed_by_the_robots(stack):
+    s = stack()
+    s.start(run_until=FAULT_T)
+    with s.cond:
+        before = [(tr.t, np.asarray(tr.states)) for _, tr in s.truth]
+    killed = s.signal(None, signal.SIGKILL)
+    assert s.alive.wait(s.alive_key(None), False, timeout=2)
+    detect = {rid: s.wait_status(rid, lambda st: st.mode == "hold" and st.reason == "feedback silent",
+                                 5, killed)[0] - killed for rid in s.ids}
+    t_kill = s.scn_time(killed)
+    for rid in s.ids:                                     # down for >= 1 s of the robots' clock
+        s.wait_status(rid, lambda st: st.stamp - s.t0 >= t_kill + 1.0, 10, killed)
+    old_plant = s.plant
+    s.start_plant("--resume")                             # READY plant: axes booted IDLE
+    ready = time.monotonic()
+    back = {}
+    for rid in s.ids:
+        mono, st = s.wait_status(rid, lambda st: st.mode == "run" and st.reason == ""
+                                 and st.counters.get("watchdog_rearms", 0) >= 2, 20, ready)
+        back[rid] = (mono - ready, st.counters)
+    t_ready = s.scn_time(ready)
+    s.wait_time(t_ready + 10.0, timeout=10.0 / SPEED + 10)
+    with s.cond:
+        after = [(tr.t, np.asarray(tr.states)) for m, tr in s.truth if m >= ready]
+    rcs = s.stop()
+    assert old_plant.p.poll() == -signal.SIGKILL
+    assert set(rcs.values()) == {0}, rcs
+    tp = s.timing("plant")
+    assert tp["counters"]["resumed"] == 1
+    # the world went on from where it was: no jump back to the start poses (coasting only)
+    t_last, s_last = before[-1]
+    t_first, s_first = after[0]
+    jump = np.hypot(*(s_first[:, :2] - s_last[:, :2]).T)
+    coast = np.abs(s_last[:, 3]) * (t_first - t_last) + 0.05
+    t, state, tau, ids = s.plant_record()
+    fe = formation_error(s.scn, state, ids)
+    rejoin = {rid: first_time(t, fe[rid] < 0.1, t_ready) for rid in (2, 3)}
+    truth = np.stack([st for _, st in before + after])
+    sf_truth = safety(s.scn, truth)
+    sf = safety(s.scn, state)
+    print(f"\nplant SIGKILL + --resume: robots hold 'feedback silent' after "
+          f"{', '.join(f'{d * 1e3:.0f}' for d in detect.values())} ms wall; plant down {t_ready - t_kill:.2f} s; "
+          f"robots re-armed and running {', '.join(f'{b[0]:.2f}' for b in back.values())} s wall after READY "
+          f"(re-arms {[b[1].get('watchdog_rearms') for b in back.values()]}, encoder re-bases "
+          f"{[b[1].get('encoder_jumps', 0) for b in back.values()]}); world moved {jump.round(2).tolist()} m "
+          f"over the gap (coast bound {coast.round(2).tolist()}); followers in slot "
+          f"{_s(rejoin[2], t_ready)}/{_s(rejoin[3], t_ready)} s after READY; truth 10 Hz {sf_truth}; "
+          f"resumed record {sf}")
+    for rid in s.ids:
+        assert detect[rid] <= 10 * T_WALL + 5 * T_WALL     # E2E timeout of the fix + ticks
+        assert back[rid][0] <= 3.0
+    assert np.all(jump <= coast)
+    assert all(r is not None and r - t_ready <= 10.0 for r in rejoin.values()), rejoin
+    assert sf_truth["collisions"] == 0 and sf["collisions"] == 0
