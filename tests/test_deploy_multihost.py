@@ -318,7 +318,10 @@ def run_multihost(lan: Lan, out: Path, secure: bool) -> dict:
     try:
         # the router host runs nothing else: give its process the robots' priority, or
         # SCHED_FIFO robots and plant starve it on a small machine (poses queue up in it)
-        chrt = ["chrt", "-f", str(RT_ROBOT)] if shutil.which("chrt") else []
+        chrt = ["chrt", "-f", str(RT_ROBOT)]
+        if shutil.which("chrt") is None or subprocess.run([*chrt, "true"],
+                                                          capture_output=True).returncode != 0:
+            chrt = []                         # SCHED_FIFO not permitted: normal scheduling
         router = Proc("router", lan.ns("router"),
                       [*chrt, py, "-m", "protocol.zenoh_config", "router", "--config", str(cfg)], logs)
         procs.append(router)
