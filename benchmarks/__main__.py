@@ -24,8 +24,8 @@ The loop-timing and raw-Zenoh processes run at the scheduling policy ``formation
 gives the robots (SCHED_FIFO at formation.launch.RT_ROBOT where permitted).
 
 Order: codec/bus, simulator, loop timing (two rates back to back, robot and bare loop
-concurrently), raw Zenoh baseline, then the scale search (its first size is the pose-age
-run).  Prints one summary table and writes ``benchmarks/results.json`` (or ``--out``).
+concurrently), then the scale search; its first size is the pose-age run, with the raw
+Zenoh baseline running alongside it (same time, same machine load).  Prints one summary table and writes ``benchmarks/results.json`` (or ``--out``).
 """
 from __future__ import annotations
 
@@ -151,19 +151,19 @@ def run(quick: bool, scale_sizes, scale_duration: float, loop_duration: float,
     res["loop"]["load_avg_after"] = _load()
     log(loop_timing.table({k: v for k, v in res["loop"].items() if k != "load_avg_after"}))
 
-    raw_s = 3.0 if quick else 30.0
-    log(f"raw Zenoh baseline ({raw_s:g} s) ...")
-    raw = pose_age.raw_zenoh(raw_s, rt_priority=prio)
-    raw["load_avg_after"] = _load()
-
     base = out_dir or Path(tempfile.mkdtemp(prefix="bench-launch-"))
-    log(f"scale search {list(scale_sizes)} ({scale_duration:g} s each, runs in {base}) ...")
+    log(f"scale search {list(scale_sizes)} ({scale_duration:g} s each, runs in {base}); "
+        f"the raw Zenoh baseline runs alongside the first size ...")
     try:
-        sc = scale.search(scale_sizes, scale_duration, base, log=lambda s: log("  " + s))
+        sc = scale.search(scale_sizes, scale_duration, base, log=lambda s: log("  " + s),
+                          alongside_first=lambda: pose_age.raw_zenoh(scale_duration, rt_priority=prio))
     finally:
         if out_dir is None:
             shutil.rmtree(base, ignore_errors=True)
     sc["load_avg_after"] = _load()
+    if "result" not in sc["alongside"]:
+        raise RuntimeError(f"raw Zenoh baseline failed: {sc['alongside'].get('error')}")
+    raw = sc.pop("alongside")["result"]
     res["scale"] = sc
     first = sc["sizes"][0]
     stack = first["pose_age_ms"]

@@ -164,11 +164,27 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
 
 
 def search(sizes=(3, 6, 10, 15, 20, 25), duration: float = 60.0, out: Path | None = None,
-           age: str = "pub_rx", log=print) -> dict:
+           age: str = "pub_rx", log=print, alongside_first=None) -> dict:
+    """``alongside_first``: a callable run in a thread while the first size runs (the raw
+    Zenoh baseline, so it sees the same machine load); its result is ``alongside``."""
     base = Path(out) if out else Path(tempfile.mkdtemp(prefix="bench-scale-"))
     rows = []
-    for n in sizes:
-        r = run_size(n, duration, base / f"n{n}", age=age)
+    along: dict = {}
+    for i, n in enumerate(sizes):
+        th = None
+        if i == 0 and alongside_first is not None:
+            def target():
+                try:
+                    along["result"] = alongside_first()
+                except Exception as e:          # reported, the scale search goes on
+                    along["error"] = repr(e)
+            th = threading.Thread(target=target, daemon=True)
+            th.start()
+        try:
+            r = run_size(n, duration, base / f"n{n}", age=age)
+        finally:
+            if th is not None:
+                th.join()
         rows.append(r)
         if log:
             log(row_line(r))
@@ -184,7 +200,7 @@ def search(sizes=(3, 6, 10, 15, 20, 25), duration: float = 60.0, out: Path | Non
             best = r["robots"]
         return best
     by_age = {k: upto(lambda r, k=k: r["passed_without_age"] and r["age_p99_ok"][k]) for k in AGES}
-    return {"age_criterion": age, "age_limit_ms": AGE_LIMIT_MS, "sizes": rows,
+    return {"age_criterion": age, "age_limit_ms": AGE_LIMIT_MS, "sizes": rows, "alongside": along,
             "max_robots_by_age_criterion": by_age,
             "max_robots_without_age_criterion": upto(lambda r: r["passed_without_age"]),
             "max_robots": max(passed) if passed else 0,
