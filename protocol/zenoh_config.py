@@ -14,7 +14,7 @@ Exact zenoh 1.x (verified with eclipse-zenoh 1.10.2) configuration keys written 
                                            explicit 127.0.0.1 ones), false if gossip=False
     scouting/gossip/multihop               false
     adminspace/enabled                     only when asked (listening_locators needs it)
-    transport/link/tx/lease                LEASE_MS = 800 (zenoh's default is 10000): a
+    transport/link/tx/lease                LEASE_MS = 1000 (zenoh's default is 10000): a
                                            frozen peer's liveliness tokens and links go
                                            within 1 s; a killed one's at once (socket closed)
     transport/link/tx/keep_alive           4 keep-alives per lease (zenoh's default)
@@ -43,7 +43,7 @@ DEFAULT_ROUTER_PORT = 7447
 DEFAULT_ROUTER_LISTEN = (f"tcp/{LOOPBACK}:{DEFAULT_ROUTER_PORT}",)
 DEFAULT_PEER_LISTEN = (f"tcp/{LOOPBACK}:0",)
 _PROTOCOLS = ("tcp", "tls", "udp", "quic")
-LEASE_MS = 800              # transport lease: a silent (frozen) peer is dropped within 1 s
+LEASE_MS = 1000             # transport lease (<= 1 s): a silent (frozen) peer is dropped within it
 KEEP_ALIVE = 4              # keep-alive messages per lease period
 
 

@@ -6,10 +6,12 @@ the observer down.
 Synchronisation is on events only: READY lines, liveliness tokens, status samples, truth
 samples (bounded waits on conditions).  Every process is ended by pid (procs fixture).
 
-Speed: FORMATION_FAULT_SPEED (default 1).  At 2x the axis watchdog (0.1 s clock) is 50 ms
-wall, and on the loaded 2-core dev machine scheduling stalls of that size happen (the
-paper-static launch at 2x counted 35 overruns and 3 watchdog re-arms in 85 s); the fault
-cases are short, so they run at real time.
+Speed: FORMATION_FAULT_SPEED (default 1).  Measured on the loaded 2-core dev machine
+(load average ~4-6 from parallel work), 20 s of paper-static through `formation launch`:
+overruns per robot 0/0/0 at 1x, 0/1/1 at 2x, 5/4/10 at 3x, 19/43/49 at 4x; the full
+paper-static with the issue's link at 2x: 35 overruns and 3 watchdog re-arms in 85 s (at
+2x the 0.1 s axis watchdog is 50 ms wall).  The fault cases are short, so they run at
+real time, where the timing assertions mean what they say.
 """
 from __future__ import annotations
 

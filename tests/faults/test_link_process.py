@@ -10,6 +10,7 @@ import pytest
 
 from fault_helpers import SPEED, Stack, first_time, formation_error, safety, scenario
 from stack_helpers import ROOT, formation_cmd
+from stack_helpers import SPEED as LAUNCH_SPEED          # FORMATION_TEST_SPEED, default 2
 
 pytestmark = pytest.mark.slow
 
@@ -78,7 +79,7 @@ def test_paper_static_with_latency_jitter_loss_in_launch(procs, tmp_path):
                    + "\n[link]\nlatency = 0.1\njitter = 0.02\ndrop = 0.2\n")
     out = tmp_path / "run"
     procs.watch(out)
-    speed = 2.0
+    speed = LAUNCH_SPEED
     p = procs.start(formation_cmd("launch", scn, "--out", out, "--speed", speed, "--no-figures"))
     rc = p.wait(timeout=120 / speed + 120)
     assert rc == 0, p.output()

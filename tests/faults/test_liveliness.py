@@ -1,13 +1,13 @@
 """Leader loss through liveliness: a killed process's token goes at once (its sockets are
 closed by the kernel), a frozen one's within the transport lease (protocol.zenoh_config
-LEASE_MS = 0.8 s).  Real processes; the test watches with its own Zenoh session."""
+LEASE_MS = 1 s).  Real processes; the test watches with its own Zenoh session."""
 import os
 import signal
 import time
 
 import pytest
 
-from protocol.zenoh_config import AliveWatcher, free_tcp_port, open_session, peer_config
+from protocol.zenoh_config import LEASE_MS, AliveWatcher, free_tcp_port, open_session, peer_config
 from stack_helpers import PY, ROOT
 
 HOLDER = """
@@ -46,7 +46,7 @@ def test_token_of_a_killed_or_frozen_process_goes(procs, how):
             if how == "SIGSTOP":
                 os.kill(p.pid, signal.SIGCONT)
         print(f"\n{how}: token gone after {dt * 1e3:.0f} ms")
-        limit = 0.05 if how == "SIGKILL" else 1.0          # lease 0.8 s + its check
+        limit = 0.05 if how == "SIGKILL" else LEASE_MS / 1e3 + 0.05    # the lease (+ its check)
         assert dt <= limit, f"{how}: {dt * 1e3:.0f} ms > {limit * 1e3:.0f} ms"
         watcher.close()
     finally:

@@ -12,6 +12,7 @@ import pytest
 from fault_helpers import (SPEED, Stack, first_time, formation_error, safety, scenario,
                            settled_time)
 from protocol import can_codec as cc
+from protocol.zenoh_config import LEASE_MS
 
 pytestmark = pytest.mark.slow
 FAULT_T = 3.0
@@ -98,7 +99,7 @@ def test_leader_frozen_followers_stop_and_rejoin(stack):
     limit = s.scn.follower["staleness_limit"] / SPEED
     for rid in (2, 3):
         assert stale[rid] <= limit + 0.1, stale           # staleness limit (+ tick, transport)
-        assert lost[rid] <= 1.0 + T_WALL, lost            # zenoh lease 0.8 s: within 1 s
+        assert lost[rid] <= LEASE_MS / 1e3 + 0.05, lost    # within the zenoh lease (1 s)
         assert rejoin[rid] is not None and rejoin[rid] - t_cont <= 8.0, rejoin
     assert sf["collisions"] == 0
 
