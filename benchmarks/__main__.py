@@ -275,7 +275,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     sizes = a.scale_sizes or ("3" if a.quick else "3,6,10,15,20,25")
     res = run(a.quick, tuple(int(s) for s in sizes.split(",")),
-              a.scale_duration or (4.0 if a.quick else 60.0),
+              a.scale_duration or (5.0 if a.quick else 60.0),
               a.loop_duration or (2.0 if a.quick else 60.0),
               Path(a.runs_dir) if a.runs_dir else None, a.rt_priority)
     out = Path(a.out) if a.out else RESULTS

@@ -74,6 +74,7 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
     first: dict[str, tuple[float, float]] = {}
     last: dict[str, tuple[float, float]] = {}
     t_ready = None
+    settle = min(2.0, duration / 4)
     timeout = duration + 120.0
     try:
         while True:
@@ -101,7 +102,7 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
                 c = _cpu_seconds(pid)
                 if c is None:
                     continue
-                if now - t_ready >= 2.0 and name not in first:   # past the start transient
+                if now - t_ready >= settle and name not in first:   # past the start transient
                     first[name] = (now, c)
                 last[name] = (now, c)
     finally:
@@ -114,7 +115,7 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
     cpu = {}
     for name, (t1, c1) in first.items():
         t2, c2 = last[name]
-        if t2 - t1 > 1.0:
+        if t2 - t1 >= 1.0:
             cpu[name] = (c2 - c1) / (t2 - t1)
     robots_cpu = [v for k, v in cpu.items() if k.startswith("robot")]
     metrics = {}

@@ -42,7 +42,7 @@ def test_benchmarks_quick(tmp_path):
         assert math.isfinite(r["ratio_p99"]) and r["ratio_p99"] > 0
 
     raw = res["pose_age"]["raw_zenoh_ms"]
-    assert raw["received"] == raw["sent"] > 0 and 0 < raw["p50"] <= raw["p99"]
+    assert raw["received"] == raw["sent"] > 0 and 0 < raw["p50"] <= raw["p99"], raw
     stack = res["pose_age"]["stack_ms"]
     for k in ("pub_rx", "tick_rx", "use", "e2e"):
         assert stack[k]["n"] > 0 and 0 < stack[k]["p50"] <= stack[k]["p99"], k
@@ -50,8 +50,8 @@ def test_benchmarks_quick(tmp_path):
     assert stack["tick_rx"]["p50"] >= stack["pub_rx"]["p50"]
 
     size = res["scale"]["sizes"][0]
-    assert size["robots"] == 3 and size["exit"] == 0 and size["min_ticks"] > 0
-    assert size["cpu_per_robot_mean"] is not None and 0 < size["cpu_per_robot_mean"] < 2
+    assert size["robots"] == 3 and size["exit"] == 0 and size["min_ticks"] > 0, size
+    assert size["cpu_per_robot_mean"] is not None and 0 < size["cpu_per_robot_mean"] < 2, size
     procs = json.loads((runs / "n3" / "processes.json").read_text())["processes"]
     assert len(procs) == 4 and not [q["pid"] for q in procs if _alive(q["pid"])]
 
