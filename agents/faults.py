@@ -142,6 +142,30 @@ class SafeStop:
         return tr, tl, abs(self.v) < REST and abs(self.w) < REST
 
 
+class VelocityPredictor:
+    """(v, w) of the robot from its encoders when they report, otherwise from the nominal
+    model driven by the torques it commanded (the plant's wheels are frictionless, so a
+    held-constant (v, w) is wrong the moment the torque is not zero)."""
+
+    def __init__(self, params, rate_hz: float):
+        self.E = input_matrix(params)
+        self.lim = params.max_wheel_torque
+        self.T = 1.0 / rate_hz
+        self.v = self.w = 0.0
+        self.stale = 0                    # ticks since the last measurement
+
+    def measured(self, v: float, w: float) -> None:
+        self.v, self.w, self.stale = float(v), float(w), 0
+
+    def commanded(self, tau_right: float, tau_left: float) -> None:
+        """The torques sent this tick act until the next one."""
+        tr = max(-self.lim, min(self.lim, tau_right))
+        tl = max(-self.lim, min(self.lim, tau_left))
+        self.v += (self.E[0, 0] * tr + self.E[0, 1] * tl) * self.T
+        self.w += (self.E[1, 0] * tr + self.E[1, 1] * tl) * self.T
+        self.stale += 1
+
+
 def agent_at(scn, robot_id: int, pose: tuple[float, float, float]) -> Agent:
     """The robot's control core as if its scenario start pose were ``pose``."""
     robots = tuple(dataclasses.replace(r, start=tuple(float(x) for x in pose))

@@ -124,7 +124,9 @@ class Robot:
         self.belief: LeaderEstimate = self.leader_link.belief
         self.rejects = faults.Rejects(f"robot{robot_id}")
         self.safe_stop = faults.SafeStop(self.params, self.rate)
+        self.vel_pred = faults.VelocityPredictor(self.params, self.rate)
         self.held = False                 # the last tick was a feedback hold (safe stop)
+        self.held_rest = False            # ... and the safe stop had brought it to rest
         self.enc_t: float | None = None   # tick time of the newest encoder sample used
         self.can_rx_t: float | None = None    # clock time of the newest frame of our axes/fix
         self.pose_bad: str | None = None      # last non-OK E2E status of the fix (since OK)
@@ -472,6 +474,10 @@ class Robot:
             self.drain_can(now)
             t = k * T
             own = self.estimate(t, tick_base + k)
+            if self.enc_t == t:
+                self.vel_pred.measured(own.v, own.w)
+            else:                             # no encoder sample this tick: (v, w) from the
+                own = own._replace(v=self.vel_pred.v, w=self.vel_pred.w)   # torques sent
             # --- health ---
             hold = None
             for node in self.nodes:
@@ -524,19 +530,25 @@ class Robot:
                     self.safe_stop.start(own.v, own.w)
                     self.held = True
                 fresh = self.enc_t == t
-                tr, tl, _ = self.safe_stop.step(own.v if fresh else None, own.w if fresh else None)
+                tr, tl, self.held_rest = self.safe_stop.step(own.v if fresh else None,
+                                                             own.w if fresh else None)
                 self.mode, self.reason = "hold", hold
                 self.send_torque(tr, tl)
+                self.vel_pred.commanded(tr, tl)
                 self.publish_pose(now, own)
                 if k < self.n_rec:
                     rec["t"][k] = t
                     rec["tau_right"][k], rec["tau_left"][k] = tr, tl
                     rec["mode"][k] = MODE_CODES["hold"]
             else:
-                if self.held:                 # back from a feedback hold: the robot may have
-                    self.held = False         # moved unseen (coasted): go on from where it is
-                    self.agent = faults.agent_at(self.scn, self.rid, (own.x, own.y, own.theta))
-                    self.counters["reseeds"] = self.counters.get("reseeds", 0) + 1
+                if self.held:                 # back from a feedback hold
+                    self.held = False
+                    if self.held_rest:        # braked to rest (it may have moved unseen, e.g.
+                        # coasted while the plant was down): the core starts from here at rest
+                        self.agent = faults.agent_at(self.scn, self.rid, (own.x, own.y, own.theta))
+                        self.counters["reseeds"] = self.counters.get("reseeds", 0) + 1
+                    else:                     # a short gap: go on, no reference jump
+                        self.agent.last_t = t - T
                 w_ = self.world
                 dtw = t - w_.t
                 obstacles = (np.asarray(w_.centers, float).reshape(-1, 2)
@@ -547,6 +559,7 @@ class Robot:
                               if others else np.zeros((0, 2)))
                 cmd = self.agent.step(t, own, leader, obstacles, neighbours)
                 self.send_torque(cmd.tau_right, cmd.tau_left)
+                self.vel_pred.commanded(cmd.tau_right, cmd.tau_left)
                 # a follower without a usable leader runs the core's controlled stop
                 self.mode = "done" if cmd.done else ("hold" if leader_why else "run")
                 self.reason = leader_why

@@ -38,11 +38,12 @@ _n = itertools.count()
 
 
 def scenario(tmp_path: Path, extra: str = "", duration: float = 40.0,
-             name: str = "fault") -> Path:
-    """paper-static with a shorter duration, a [scenario] name and extra TOML appended."""
-    src = (ROOT / "scenarios/paper-static.toml").read_text()
-    src = src.replace('name = "paper-static"', f'name = "{name}"')
-    src = src.replace("duration = 120.0", f"duration = {duration}")
+             name: str = "fault", base: str = "paper-static") -> Path:
+    """scenarios/<base>.toml with a shorter duration, a [scenario] name and extra TOML."""
+    import re
+    src = (ROOT / f"scenarios/{base}.toml").read_text()
+    src = src.replace(f'name = "{base}"', f'name = "{name}"')
+    src = re.sub(r"(?m)^duration = .*$", f"duration = {duration}", src, count=1)
     p = tmp_path / f"{name}.toml"
     p.write_text(src + "\n" + extra + "\n")
     return p

@@ -192,3 +192,19 @@ def test_agent_at_starts_the_core_from_the_given_pose():
     obstacles = (np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)))
     cmd = ag.step(0.0, State(3.0, 1.0, 0.5), State(4.0, 1.0, 0.5), obstacles, np.zeros((0, 2)))
     assert math.hypot(cmd.ref.x - 3.0, cmd.ref.y - 1.0) < 0.05
+
+
+def test_velocity_predictor_follows_the_commanded_torques():
+    from agents.faults import VelocityPredictor
+    from formation.core.dynamics import Plant
+    scn = parse(BASE)
+    plant = Plant.from_scenario(scn)
+    pred = VelocityPredictor(RobotParams.nominal(scn), 100.0)
+    pred.measured(0.0, 0.0)
+    for k in range(50):
+        tau = (0.3, 0.1) if k < 25 else (-0.2, -0.2)
+        pred.commanded(*tau)
+        plant.step([tau, [0.0, 0.0]], 0.01, k * 0.01)
+    assert pred.stale == 50
+    assert pred.v == pytest.approx(plant.state[0, 3], abs=1e-9)
+    assert pred.w == pytest.approx(plant.state[0, 4], abs=1e-9)
