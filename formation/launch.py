@@ -47,6 +47,10 @@ from .scenario import ScenarioError, load
 
 STOP_WAITS = (1.5, 1.0, 1.0)     # s after SIGINT, SIGTERM, SIGKILL
 READY_TIMEOUT = 60.0             # wall s for every token to appear
+LIVELINESS_GRACE = 3.0           # wall s a live child's token may be missing before the run
+                                 # fails: with the 1 s Zenoh lease an overloaded launcher
+                                 # (SCHED_OTHER under RT throttling) can drop a link that
+                                 # reconnects at once; a dead child is caught by poll()
 LOG_TAIL = 15
 RT_PLANT = 30                    # SCHED_FIFO priorities (the plant is the "hardware")
 RT_ROBOT = 20
@@ -480,13 +484,20 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
 
         # --- run ---
         done_since: float | None = None
+        lost_since: dict[str, float] = {}
         while rc == 0 and not failed and not interrupted.is_set():
             interrupted.wait(0.05)
             dead = [c for c in children if c.poll() is not None]
             if dead:
                 failed = dead
                 break
-            lost = [k for k in want if not watcher.is_alive(k)]
+            now_w = time.monotonic()
+            for k in want:
+                if watcher.is_alive(k):
+                    lost_since.pop(k, None)
+                else:
+                    lost_since.setdefault(k, now_w)
+            lost = sorted(k for k, t_lost in lost_since.items() if now_w - t_lost > LIVELINESS_GRACE)
             if lost:
                 print(f"formation launch: liveliness lost: {lost}", file=sys.stderr)
                 rc = 1
