@@ -127,7 +127,7 @@ def simulator(quick: bool) -> dict:
 
 # --- the whole run ---------------------------------------------------------------------------
 def run(quick: bool, scale_sizes, scale_duration: float, loop_duration: float,
-        out_dir: Path | None, rt_priority: int | None = None) -> dict:
+        out_dir: Path | None, rt_priority: int | None = None, keep_going: bool = False) -> dict:
     from benchmarks import loop_timing, pose_age, scale
 
     prio = loop_timing.default_priority(rt_priority)
@@ -156,7 +156,8 @@ def run(quick: bool, scale_sizes, scale_duration: float, loop_duration: float,
         f"the raw Zenoh baseline runs alongside the first size ...")
     try:
         sc = scale.search(scale_sizes, scale_duration, base, log=lambda s: log("  " + s),
-                          alongside_first=lambda: pose_age.raw_zenoh(scale_duration, rt_priority=prio))
+                          alongside_first=lambda: pose_age.raw_zenoh(scale_duration, rt_priority=prio),
+                          keep_going=keep_going)
     finally:
         if out_dir is None:
             shutil.rmtree(base, ignore_errors=True)
@@ -179,6 +180,10 @@ def run(quick: bool, scale_sizes, scale_duration: float, loop_duration: float,
     res["meta"]["load_avg_end"] = _load()
     res["summary"] = summary(res)
     return res
+
+
+def _fmt(x, f="{:.2f}") -> str:
+    return "-" if x is None else f.format(x)
 
 
 def _met(ok) -> str:
@@ -222,6 +227,15 @@ def summary(res: dict) -> list[dict]:
     add(f"robots at 100 Hz, 0 overruns, pose age ({sc['age_criterion']}) p99 < 10 ms",
         f"{sc['max_robots']}" + (f" (fails at {sc['first_failure']})" if sc["first_failure"] else ""),
         f"{os.cpu_count()} CPUs", "", f">= {TARGETS['robots']}", sc["max_robots"] >= TARGETS["robots"])
+    for r in sc["sizes"]:
+        b = r.get("bare_loop_alongside") or {}
+        a = r["pose_age_ms"]
+        add(f"  N={r['robots']}: robot overruns; pose age p99 put->rx / tick->torque (ms)",
+            f"{r['overruns_total']} in {r['robots']}x{r['min_ticks']} ticks; "
+            f"{_fmt(a['pub_rx']['p99'])} / {_fmt(a['e2e']['p99'])}",
+            f"bare loop alongside: {b.get('overruns')} overruns, jitter p99 "
+            f"{_fmt((b.get('jitter_ms') or {}).get('p99'), '{:.3f}')} ms", "",
+            "", r["passed"])
     by = sc["max_robots_by_age_criterion"]
     add("  same, by pose age use / e2e; without an age limit",
         f"{by['use']} / {by['e2e']}; {sc['max_robots_without_age_criterion']}", "", "", "", None)
@@ -271,13 +285,15 @@ def main(argv=None) -> int:
     ap.add_argument("--rt-priority", type=int, default=None,
                     help="SCHED_FIFO priority of the loop and raw-Zenoh baseline processes "
                     "(default: the robots' priority in formation launch; 0 = SCHED_OTHER)")
+    ap.add_argument("--scale-keep-going", action="store_true",
+                    help="run every scale size, past the first failure (the trend of CPU and overruns)")
     ap.add_argument("--runs-dir", default=None, help="keep the launch runs here (default: a temp dir)")
     a = ap.parse_args(argv)
     sizes = a.scale_sizes or ("3" if a.quick else "3,6,10,15,20,25")
     res = run(a.quick, tuple(int(s) for s in sizes.split(",")),
               a.scale_duration or (5.0 if a.quick else 60.0),
               a.loop_duration or (2.0 if a.quick else 60.0),
-              Path(a.runs_dir) if a.runs_dir else None, a.rt_priority)
+              Path(a.runs_dir) if a.runs_dir else None, a.rt_priority, a.scale_keep_going)
     out = Path(a.out) if a.out else RESULTS
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2, default=float) + "\n")

@@ -86,6 +86,10 @@ def child(kind: str, rate: float, duration: float, start_at: float, rt_priority:
     from formation.clock import RealClock
 
     rt = set_realtime(rt_priority, f"loop_timing {kind}")
+    import signal
+    import threading
+    stop = threading.Event()                       # SIGTERM ends the loop early, results printed
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
 
     period = 1.0 / rate
     clock = RealClock(epoch=start_at)              # clock 0 = the shared start instant
@@ -100,7 +104,7 @@ def child(kind: str, rate: float, duration: float, start_at: float, rt_priority:
     exec_s = 0.0
     if kind == "robot":
         loop = FixedRateLoop(clock, period)
-        loop.run(lambda k, deadline: body(k), lambda: clock.now() >= t_end)
+        loop.run(lambda k, deadline: body(k), lambda: clock.now() >= t_end or stop.is_set())
         stats = loop.stats
     else:
         stats = LoopStats(period, clock.to_wall)
@@ -109,7 +113,7 @@ def child(kind: str, rate: float, duration: float, start_at: float, rt_priority:
             deadline = k * period
             clock.sleep_until(deadline)
             wake = clock.now()
-            if wake >= t_end:
+            if wake >= t_end or stop.is_set():
                 break
             stats.add(deadline, wake, wake)
             k += 1

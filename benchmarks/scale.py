@@ -9,6 +9,10 @@ second, the CPU time of each process (``/proc/<pid>/stat`` utime + stime of the 
 ``processes.json``) is sampled; CPU per process = its CPU seconds over the wall seconds of
 the run phase (from the launcher's "ready" line to the last sample).
 
+Alongside every size a bare 100 Hz sleep loop (benchmarks.loop_timing, the robots'
+scheduling policy) runs as the same-minute baseline of the machine's own noise; its
+overruns and jitter are recorded with the size.
+
 A size passes when the launch exits 0, every robot ran at least 95 % of its ticks, the
 robots' loops had zero overruns in total, and the followers' leader-pose age p99
 (pooled, see benchmarks.pose_age) is under the limit (10 ms) -- the age used is named by
@@ -58,6 +62,14 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
     toml.write_text(to_toml(scn))
     cmd = [sys.executable, "-m", "formation.cli", "launch", str(toml), "--out", str(out), "--no-figures"]
     t_start = time.monotonic()
+    # the machine's own noise in the same minute: a bare 100 Hz sleep loop at the robots'
+    # scheduling policy, over the launch's start-up and run
+    from benchmarks.loop_timing import default_priority
+    bare = subprocess.Popen([sys.executable, "-m", "benchmarks.loop_timing", "--child", "bare",
+                             "--rate", repr(rate_hz), "--duration", repr(duration + 15.0),
+                             "--start-at", repr(time.monotonic() + 1.0),
+                             "--rt-priority", str(default_priority(None))],
+                            stdout=subprocess.PIPE, text=True, cwd=ROOT)
     launcher = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     ready = threading.Event()
     err_lines: list[str] = []
@@ -111,6 +123,17 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
             launcher.wait()
         stdout = launcher.stdout.read() if launcher.stdout else ""
         reader.join(timeout=5.0)
+        try:
+            if bare.poll() is None:
+                bare.terminate()                  # ends its loop; it prints what it measured
+            bare_out, _ = bare.communicate(timeout=30.0)
+            bare_res = json.loads(bare_out.strip().splitlines()[-1]) if bare.returncode == 0 else None
+        except (subprocess.TimeoutExpired, ValueError, IndexError):
+            bare_res = None
+        finally:
+            if bare.poll() is None:
+                bare.kill()
+                bare.wait()
     rc = launcher.returncode
     cpu = {}
     for name, (t1, c1) in first.items():
@@ -155,6 +178,9 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
         "cpu_per_robot_mean": sum(robots_cpu) / len(robots_cpu) if robots_cpu else None,
         "cpu_per_robot_max": max(robots_cpu) if robots_cpu else None,
         "cpu_plant": cpu.get("plant"), "cpu_total": sum(cpu.values()) if cpu else None,
+        "bare_loop_alongside": None if bare_res is None else {
+            "overruns": bare_res["overruns"], "ticks": bare_res["ticks"],
+            "jitter_ms": bare_res["jitter_ms"], "sched": bare_res.get("sched")},
         "plant_counters": plant.get("counters"),
         "plant_sensor_latency_ms": plant.get("sensor_latency_ms"),
         "load_avg_1min_after": os.getloadavg()[0],
@@ -165,7 +191,7 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
 
 
 def search(sizes=(3, 6, 10, 15, 20, 25), duration: float = 60.0, out: Path | None = None,
-           age: str = "pub_rx", log=print, alongside_first=None) -> dict:
+           age: str = "pub_rx", log=print, alongside_first=None, keep_going: bool = False) -> dict:
     """``alongside_first``: a callable run in a thread while the first size runs (the raw
     Zenoh baseline, so it sees the same machine load); its result is ``alongside``."""
     base = Path(out) if out else Path(tempfile.mkdtemp(prefix="bench-scale-"))
@@ -189,7 +215,7 @@ def search(sizes=(3, 6, 10, 15, 20, 25), duration: float = 60.0, out: Path | Non
         rows.append(r)
         if log:
             log(row_line(r))
-        if not r["passed"]:
+        if not r["passed"] and not keep_going:
             break
     passed = [r["robots"] for r in rows if r["passed"]]
 
@@ -215,10 +241,13 @@ def _f(x, fmt="{:.2f}"):
 def row_line(r: dict) -> str:
     a = r["pose_age_ms"]
     failed = [k for k, v in r["checks"].items() if not v]
+    b = r.get("bare_loop_alongside") or {}
     return (f"N={r['robots']:>3}  {'pass' if r['passed'] else 'FAIL'}  overruns {r['overruns_total']}  "
             f"age p99 pub_rx/tick_rx/use/e2e {'/'.join(_f(a[k]['p99']) for k in AGES)} ms  "
             f"cpu/robot {_f(r['cpu_per_robot_mean'], '{:.1%}')}  plant {_f(r['cpu_plant'], '{:.1%}')}  "
-            f"total {_f(r['cpu_total'], '{:.0%}')}" + (f"  failed: {', '.join(failed)}" if failed else ""))
+            f"total {_f(r['cpu_total'], '{:.0%}')}  bare loop alongside: overruns {b.get('overruns')}, "
+            f"jitter p99 {_f((b.get('jitter_ms') or {}).get('p99'), '{:.3f}')} ms"
+            + (f"  failed: {', '.join(failed)}" if failed else ""))
 
 
 def main(argv=None) -> int:
@@ -227,9 +256,10 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--age", choices=AGES, default="pub_rx")
     ap.add_argument("--out", help="directory for the launch runs (default: a temporary directory)")
+    ap.add_argument("--keep-going", action="store_true", help="run every size, past the first failure")
     a = ap.parse_args(argv)
     res = search(tuple(int(s) for s in a.sizes.split(",")), a.duration,
-                 Path(a.out) if a.out else None, a.age)
+                 Path(a.out) if a.out else None, a.age, keep_going=a.keep_going)
     print(f"largest passing N: {res['max_robots']}"
           + (f" (first failure at N={res['first_failure']})" if res["first_failure"] else ""))
     return 0
