@@ -145,24 +145,30 @@ class SafeStop:
 class VelocityPredictor:
     """(v, w) of the robot from its encoders when they report, otherwise from the nominal
     model driven by the torques it commanded (the plant's wheels are frictionless, so a
-    held-constant (v, w) is wrong the moment the torque is not zero)."""
+    held-constant (v, w) is wrong the moment the torque is not zero).  The torque sent at
+    time t acts until the next command (across skipped ticks too)."""
 
     def __init__(self, params, rate_hz: float):
         self.E = input_matrix(params)
         self.lim = params.max_wheel_torque
-        self.T = 1.0 / rate_hz
         self.v = self.w = 0.0
-        self.stale = 0                    # ticks since the last measurement
+        self.t: float | None = None       # time (v, w) refer to
+        self.a = (0.0, 0.0)               # (v', w') of the torque in force
+        self.stale = 0                    # commands since the last measurement
 
-    def measured(self, v: float, w: float) -> None:
-        self.v, self.w, self.stale = float(v), float(w), 0
+    def measured(self, v: float, w: float, t: float) -> None:
+        self.v, self.w, self.t, self.stale = float(v), float(w), float(t), 0
 
-    def commanded(self, tau_right: float, tau_left: float) -> None:
-        """The torques sent this tick act until the next one."""
+    def at(self, t: float) -> tuple[float, float]:
+        dt = 0.0 if self.t is None else max(0.0, t - self.t)
+        return self.v + self.a[0] * dt, self.w + self.a[1] * dt
+
+    def commanded(self, tau_right: float, tau_left: float, t: float) -> None:
+        self.v, self.w = self.at(t)
+        self.t = float(t)
         tr = max(-self.lim, min(self.lim, tau_right))
         tl = max(-self.lim, min(self.lim, tau_left))
-        self.v += (self.E[0, 0] * tr + self.E[0, 1] * tl) * self.T
-        self.w += (self.E[1, 0] * tr + self.E[1, 1] * tl) * self.T
+        self.a = (self.E[0, 0] * tr + self.E[0, 1] * tl, self.E[1, 0] * tr + self.E[1, 1] * tl)
         self.stale += 1
 
 

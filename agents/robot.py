@@ -475,9 +475,10 @@ class Robot:
             t = k * T
             own = self.estimate(t, tick_base + k)
             if self.enc_t == t:
-                self.vel_pred.measured(own.v, own.w)
+                self.vel_pred.measured(own.v, own.w, self.sample_t)
             else:                             # no encoder sample this tick: (v, w) from the
-                own = own._replace(v=self.vel_pred.v, w=self.vel_pred.w)   # torques sent
+                v_p, w_p = self.vel_pred.at(t)                      # torques sent since
+                own = own._replace(v=v_p, w=w_p)
             # --- health ---
             hold = None
             for node in self.nodes:
@@ -534,7 +535,7 @@ class Robot:
                                                              own.w if fresh else None)
                 self.mode, self.reason = "hold", hold
                 self.send_torque(tr, tl)
-                self.vel_pred.commanded(tr, tl)
+                self.vel_pred.commanded(tr, tl, t)
                 self.publish_pose(now, own)
                 if k < self.n_rec:
                     rec["t"][k] = t
@@ -559,7 +560,7 @@ class Robot:
                               if others else np.zeros((0, 2)))
                 cmd = self.agent.step(t, own, leader, obstacles, neighbours)
                 self.send_torque(cmd.tau_right, cmd.tau_left)
-                self.vel_pred.commanded(cmd.tau_right, cmd.tau_left)
+                self.vel_pred.commanded(cmd.tau_right, cmd.tau_left, t)
                 # a follower without a usable leader runs the core's controlled stop
                 self.mode = "done" if cmd.done else ("hold" if leader_why else "run")
                 self.reason = leader_why

@@ -200,11 +200,12 @@ def test_velocity_predictor_follows_the_commanded_torques():
     scn = parse(BASE)
     plant = Plant.from_scenario(scn)
     pred = VelocityPredictor(RobotParams.nominal(scn), 100.0)
-    pred.measured(0.0, 0.0)
-    for k in range(50):
+    pred.measured(0.0, 0.0, 0.0)
+    for k in range(0, 50, 2):                        # a command every other tick (skipped ticks)
         tau = (0.3, 0.1) if k < 25 else (-0.2, -0.2)
-        pred.commanded(*tau)
-        plant.step([tau, [0.0, 0.0]], 0.01, k * 0.01)
-    assert pred.stale == 50
-    assert pred.v == pytest.approx(plant.state[0, 3], abs=1e-9)
-    assert pred.w == pytest.approx(plant.state[0, 4], abs=1e-9)
+        pred.commanded(*tau, k * 0.01)
+        plant.step([tau, [0.0, 0.0]], 0.02, k * 0.01)
+    v, w = pred.at(0.5)
+    assert pred.stale == 25
+    assert v == pytest.approx(plant.state[0, 3], abs=1e-9)
+    assert w == pytest.approx(plant.state[0, 4], abs=1e-9)
