@@ -368,7 +368,7 @@ class Robot:
             self.send(cc.robot_status(
                 self.rid, CAN_MODE.get(self.mode, cc.MODE_WAITING), self.can_counter, done=done,
                 leader_timeout=self.mode == "hold" and self.reason.startswith("leader"),
-                pose_timeout=self.mode == "hold" and self.reason.startswith("pose"),
+                pose_timeout=self.mode == "hold" and self.reason.startswith(("pose", "feedback")),
                 axis_fault=self.mode == "fault", loop_time=exec_s,
                 overruns=min(65535, stats.overruns if stats else 0)))
         except ProtocolError:
