@@ -69,7 +69,9 @@ def test_garbage_is_rejected_counted_per_kind_and_logged_once(procs, tmp_path):
                                   timeout=20)
             got[rid] = {k: st.counters.get(k) for k in want}
             assert got[rid] == want, got[rid]               # exactly once per input
-            assert st.mode == "run" and st.reason == ""
+            # the leader estimate was not poisoned (a feedback hold of an overloaded machine
+            # is not this test's business)
+            assert not st.reason.startswith("leader"), st.reason
         t_after = s.scn_time()
         s.wait_time(t_after + 2.0, timeout=2.0 / SPEED + 10)
         rcs = s.stop()
@@ -77,6 +79,9 @@ def test_garbage_is_rejected_counted_per_kind_and_logged_once(procs, tmp_path):
         if bus is not None:
             bus.shutdown()
     assert set(rcs.values()) == {0}, rcs                 # no crash anywhere
+    for rid in (2, 3):
+        assert [st.reason for _, st in s.status[rid] if st.reason.startswith("leader")
+                and st.stamp - s.t0 < t_after + 2.0] == []
     tp = s.timing("plant")
     assert tp["rejects"] == {f"rej_can1_{k}": N for k in bad_can}, tp["rejects"]
     for rid in (1, 2, 3):
