@@ -64,7 +64,6 @@ class Agent:
         self.role = spec.role
         self.params = params
         self.control = control
-        self.dt_nominal = 1.0 / control["rate_hz"]
         if spec.role == "leader":
             self.planner = LeaderPlanner(spec.start, spec.goal, planner_cfg,
                                          clearance=params.body_radius + leader_clearance,

@@ -63,7 +63,7 @@ class FollowerPlanner:
         if reach > 0:
             self.angular_accel = min(ANGULAR_ACCEL, 2.0 * cfg["max_accel"] / reach)
         self.filtered = False        # the safety filter changed u on the last tick
-        self.slot_xy = slot_point(0.0, 0.0, 0.0, 0.0, 0.0)
+        self.slot_xy = (self.x, self.y)      # the slot of the last tick (set by step)
 
     def slot_motion(self, leader) -> tuple[float, float, float, float, float]:
         """Slot position (eq. 22), its velocity, and the rotation rate of that velocity.
@@ -85,9 +85,6 @@ class FollowerPlanner:
             ay = v * w * ct - w * w * ry
             rate = (vx * ay - vy * ax) / sp2
         return leader.x + rx, leader.y + ry, vx, vy, rate
-
-    def slot(self, leader) -> tuple[float, float]:
-        return slot_point(leader.x, leader.y, leader.theta, self.l, self.psi, self.d)
 
     def _barrier(self, ux, uy, cx, cy, reach, ovx, ovy):
         """Apply one barrier condition; reach = obstacle radius + own body + margin."""
