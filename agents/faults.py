@@ -28,16 +28,11 @@ import threading
 from formation.core.agent import Agent, State
 from formation.core.dynamics import input_matrix, input_matrix_inverse
 from formation.core.leader_estimate import LeaderEstimate
-from formation.core.link import Link, LinkSpec
+from formation.core.link import Link, LinkSpec, link_seed  # noqa: F401 (re-exported)
 
 STOP_DECEL = 1.0          # m/s^2 of the safe stop
 STOP_ALPHA = 2.0          # rad/s^2
 REST = 0.005              # m/s, rad/s: the safe stop holds zero torque below this
-
-
-def link_seed(scn, robot_id: int) -> int:
-    """The seed rule of formation/sim.py."""
-    return scn.seed * 1009 + robot_id
 
 
 class LeaderLink:

@@ -17,7 +17,7 @@ import numpy as np
 from .core.agent import Agent, State
 from .core.dynamics import Plant
 from .core.leader_estimate import LeaderEstimate
-from .core.link import Link, LinkSpec
+from .core.link import Link, LinkSpec, link_seed
 from .core.slot import SENSE_RANGE
 from .core.world import Obstacles
 from .report import rows_from_grid
@@ -71,7 +71,7 @@ def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
         if r.role == "follower":
             spec = LinkSpec.from_scenario(scn, r.id)
             if not spec.ideal:
-                links[r.id] = Link(spec, seed=scn.seed * 1009 + r.id)
+                links[r.id] = Link(spec, seed=link_seed(scn, r.id))
                 beliefs[r.id] = LeaderEstimate(scn.follower["staleness_limit"],
                                                scn.follower["prediction"])
     settled_since: float | None = None

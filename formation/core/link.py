@@ -44,6 +44,12 @@ class LinkSpec:
                    outages=outages)
 
 
+def link_seed(scn, robot_id: int) -> int:
+    """The seed of the link a robot listens through: the same in the simulator and in
+    the robot process, so both see the same impairment."""
+    return scn.seed * 1009 + robot_id
+
+
 @dataclass(order=True)
 class _Pending:
     arrive: float
