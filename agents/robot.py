@@ -476,8 +476,8 @@ class Robot:
             own = self.estimate(t, tick_base + k)
             if self.enc_t == t:
                 self.vel_pred.measured(own.v, own.w, self.sample_t)
-            else:                             # no encoder sample this tick: (v, w) from the
-                v_p, w_p = self.vel_pred.at(t)                      # torques sent since
+            elif self.vel_pred.stale >= 2:    # no encoder sample for 2+ ticks: (v, w) from
+                v_p, w_p = self.vel_pred.at(t)          # the torques sent since the last one
                 own = own._replace(v=v_p, w=w_p)
             # --- health ---
             hold = None
