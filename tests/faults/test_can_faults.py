@@ -5,24 +5,10 @@ rates below are ridden through without a stop."""
 import numpy as np
 import pytest
 
-from fault_helpers import SPEED, Stack, first_time, formation_error, safety, scenario
+from fault_helpers import SPEED, first_time, formation_error, safety
 
 pytestmark = pytest.mark.slow
 REST = 0.02
-
-
-@pytest.fixture
-def stack(procs, tmp_path):
-    made = []
-
-    def make(extra="", duration=40.0):
-        s = Stack(procs, tmp_path, scenario(tmp_path, extra, duration))
-        made.append(s)
-        return s
-    yield make
-    for s in made:
-        s.stop()
-        s.close()
 
 
 def _statuses(s, rid):

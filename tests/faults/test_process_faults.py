@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from fault_helpers import (SPEED, Stack, first_time, formation_error, safety, scenario,
+from fault_helpers import (SPEED, first_time, formation_error, safety,
                            settled_time)
 from protocol import can_codec as cc
 from protocol.zenoh_config import LEASE_MS
@@ -19,20 +19,6 @@ FAULT_T = 3.0
 EARLY_T = 0.2               # leader still accelerating: a coasting follower falls behind
 REST = 0.02                 # m/s, rad/s
 T_WALL = 0.01 / SPEED       # one control period, wall
-
-
-@pytest.fixture
-def stack(procs, tmp_path):
-    made = []
-
-    def make(extra="", duration=40.0):
-        s = Stack(procs, tmp_path, scenario(tmp_path, extra, duration))
-        made.append(s)
-        return s
-    yield make
-    for s in made:
-        s.stop()
-        s.close()
 
 
 def _s(t, ref):
