@@ -1,4 +1,6 @@
-"""`formation` command line: simulate | launch | plant | robot | router | bench.
+"""`formation` command line: simulate | sweep | launch | plant | robot.
+
+The Zenoh router of a deployment is `python -m protocol.zenoh_config router`.
 
 User mistakes (a bad scenario, a missing file, a bad option) end with one line on stderr
 and exit status 2, never a traceback.
@@ -62,9 +64,7 @@ _EXTRA_COMMANDS: list = []
 
 
 def _register_optional() -> None:
-    for mod in ("formation.sweep", "formation.launch", "agents.robot", "plant.process",
-                "protocol.zenoh_config",
-                "benchmarks"):
+    for mod in ("formation.sweep", "formation.launch", "agents.robot", "plant.process"):
         try:
             module = __import__(mod, fromlist=["register_cli"])
         except ImportError:
