@@ -8,7 +8,6 @@ nominal with a bounded disturbance of 0.3 on (v', w'), and the torque chattering
 """
 from __future__ import annotations
 
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -18,10 +17,6 @@ from formation.report import grid_from_rows
 from formation.scenario import load
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def variant(scn, **sections):
-    return dataclasses.replace(scn, **{k: {**getattr(scn, k), **v} for k, v in sections.items()})
 
 
 def leader_run(scn):
@@ -41,10 +36,10 @@ def main(argv=None) -> int:
     perturbed = {"mass": 1.25 * nom["mass"], "inertia": 1.25 * nom["inertia"],
                  "disturbance": 0.3}
     rows = {
-        "nominal, sat": variant(scn),
-        "+25 % m, I, disturbance 0.3, sat": variant(scn, plant=perturbed),
-        "nominal, sgn": variant(scn, control={"switching": "sgn"}),
-        "+25 % m, I, disturbance 0.3, sgn": variant(scn, plant=perturbed,
+        "nominal, sat": scn,
+        "+25 % m, I, disturbance 0.3, sat": scn.override(plant=perturbed),
+        "nominal, sgn": scn.override(control={"switching": "sgn"}),
+        "+25 % m, I, disturbance 0.3, sgn": scn.override(plant=perturbed,
                                                      control={"switching": "sgn"}),
     }
     results = {name: leader_run(s) for name, s in rows.items()}

@@ -55,8 +55,7 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
              scn=None) -> dict:
     scn = scn or v_formation(n, duration=duration)
     if rate_hz != scn.control["rate_hz"]:
-        import dataclasses
-        scn = dataclasses.replace(scn, control={**scn.control, "rate_hz": rate_hz})
+        scn = scn.override(control={"rate_hz": rate_hz})
     out.mkdir(parents=True, exist_ok=True)
     toml = out / f"{scn.name}.toml"
     toml.write_text(to_toml(scn))

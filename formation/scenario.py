@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -165,6 +165,18 @@ class Scenario:
     robots: tuple[RobotSpec, ...]
     obstacles: tuple[ObstacleSpec, ...]
     extra: dict[str, Any] = field(default_factory=dict)   # validated sections added later
+
+    def override(self, **sections: dict[str, Any]) -> "Scenario":
+        """A copy with some keys of named sections replaced (not re-validated), e.g.
+        ``scn.override(plant={"mass": 5.0}, link={"latency": 0.1})``."""
+        fields: dict[str, Any] = {}
+        extra = dict(self.extra)
+        for name, values in sections.items():
+            if name in extra:
+                extra[name] = {**extra[name], **values}
+            else:
+                fields[name] = {**getattr(self, name), **values}
+        return replace(self, extra=extra, **fields)
 
     def robot_by_id(self, rid: int) -> RobotSpec:
         for r in self.robots:

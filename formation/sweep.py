@@ -9,7 +9,6 @@ DIR/sweep.json and DIR/sweep.png and prints the table.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 from concurrent.futures import ProcessPoolExecutor
@@ -19,10 +18,7 @@ from .scenario import load
 
 
 def with_link(scn, prediction: bool, **link):
-    extra = dict(scn.extra)
-    extra["link"] = {**extra.get("link", {}), **link}
-    return dataclasses.replace(scn, extra=extra,
-                               follower={**scn.follower, "prediction": prediction})
+    return scn.override(link=link, follower={"prediction": prediction})
 
 
 def _cell(args):

@@ -3,7 +3,6 @@
 The paper reports leader RMSE (x, y, theta) = (0.0989, 0.062, 0.0064); we require
 <= 0.01 m, 0.01 m, 0.0064 rad, zero collisions and follower formation error rms <= 0.15 m.
 """
-import dataclasses
 from pathlib import Path
 
 import pytest
@@ -17,9 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def variant(name, **sections):
-    scn = load(ROOT / "scenarios" / f"{name}.toml")
-    changes = {sec: {**getattr(scn, sec), **vals} for sec, vals in sections.items()}
-    return dataclasses.replace(scn, **changes)
+    return load(ROOT / "scenarios" / f"{name}.toml").override(**sections)
 
 
 def run(scn):
