@@ -61,6 +61,12 @@ PHASE_MAX = 0.8
 ARM_TIMEOUT = 10.0          # wall s to see heartbeats and a closed-loop confirmation
 ARM_RETRY = 0.5             # wall s between re-sent arming requests
 POSE_TIMEOUT_TICKS = 10     # E2E timeout of the localisation fix, in control periods
+# The fix's counter check tolerates as many lost frames as its timeout does (a jump of up
+# to POSE_TIMEOUT_TICKS is OK; 11..14 are frames from the past, up to 4 back): loss is the
+# timeout's job, the counter catches repeats and reordering.  With max_delta 2, two lost
+# fixes in a row made the third WRONG_SEQUENCE and unused, so 30 % random loss held a
+# robot every few runs (3 lost-lost-wrong runs in a row reach the 10-tick timeout).
+POSE_MAX_DELTA = POSE_TIMEOUT_TICKS
 FATAL_AXIS_ERRORS = cc.AXIS_ERROR_ESTOP_REQUESTED
 ENCODER_JUMP = 0.5          # m or rad of wheel travel between two bursts: not motion, a reset
 MODE_CODES = {"arming": 0, "run": 1, "hold": 2, "done": 3, "fault": 4, "stopping": 5}
@@ -102,7 +108,7 @@ class Robot:
         self.sample_new = False
         self.enc_base: tuple[float, float] | None = None
         self.sample_t: float | None = None
-        self.pose_rx = E2EReceiver(timeout=POSE_TIMEOUT_TICKS * self.T)
+        self.pose_rx = E2EReceiver(timeout=POSE_TIMEOUT_TICKS * self.T, max_delta=POSE_MAX_DELTA)
         self.filter = quantised_filter(scn.plant["pose_noise"], pose_gain)
         self.last_predict_t: float | None = None
         self.counters = {"can_rx": 0, "can_tx": 0, "can_errors": 0, "pose_not_ok": 0,
