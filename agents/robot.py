@@ -48,6 +48,7 @@ from formation.core.params import RobotParams
 from formation.scenario import ScenarioError, load
 from protocol import can_codec as cc
 from protocol import keys
+from protocol.bus import send_burst
 from protocol.e2e import E2EReceiver, E2EStatus
 from protocol.fault_bus import FaultBus
 from protocol.errors import ProtocolError
@@ -247,9 +248,17 @@ class Robot:
             elif name == cc.NAME_HEARTBEAT:
                 self.hb[node] = (int(sig["axis_error"]), int(sig["axis_state"]), now)
 
+    def send_many(self, msgs) -> None:
+        try:
+            send_burst(self.bus, msgs)
+            self.counters["can_tx"] += len(msgs)
+        except Exception:            # a full/closed bus must not kill the loop
+            self.counters["can_errors"] += 1
+
     def send_torque(self, tau_right: float, tau_left: float) -> None:
-        self.send(cc.set_input_torque(self.right, cc.wheel_to_axis("right", tau_right)))
-        self.send(cc.set_input_torque(self.left, cc.wheel_to_axis("left", tau_left)))
+        """Set_Input_Torque to both axes, as one burst (one datagram on the fallback bus)."""
+        self.send_many((cc.set_input_torque(self.right, cc.wheel_to_axis("right", tau_right)),
+                        cc.set_input_torque(self.left, cc.wheel_to_axis("left", tau_left))))
         self.torque_sent = self.clock.now()
 
     def send_arm(self) -> None:

@@ -48,6 +48,7 @@ from plant.axis import Axis
 from plant.localisation import Localisation
 from protocol import can_codec as cc
 from protocol import keys
+from protocol.bus import send_burst
 from protocol.errors import ProtocolError
 from protocol.messages import Obstacles, Truth
 from protocol.zenoh_config import AliveWatcher, declare_alive
@@ -118,6 +119,13 @@ class PlantProcess:
         try:
             bus.send(msg)
             self.counters["can_tx"] += 1
+        except Exception:
+            self.counters["can_errors"] += 1
+
+    def send_many(self, bus, msgs) -> None:
+        try:
+            send_burst(bus, msgs)
+            self.counters["can_tx"] += len(msgs)
         except Exception:
             self.counters["can_errors"] += 1
 
@@ -226,14 +234,15 @@ class PlantProcess:
         pose = self.loc.measure(self.plant.state)
         c = tick % 15
         for i, rid in enumerate(self.ids):
-            bus = self.buses[rid]
-            for ax in self.robot_axes[i]:
-                self.send(bus, cc.encoder_estimates(ax.node_id, ax.pos, ax.vel))
+            # one burst per robot (one datagram on the fallback bus), the fix last: it
+            # ends the burst for the robot (agents.robot.Robot.drain_can)
+            burst = [cc.encoder_estimates(ax.node_id, ax.pos, ax.vel) for ax in self.robot_axes[i]]
             try:
-                self.send(bus, cc.pose(rid, float(pose[i, 0]), float(pose[i, 1]),
-                                       float(pose[i, 2]), c))
+                burst.append(cc.pose(rid, float(pose[i, 0]), float(pose[i, 1]),
+                                     float(pose[i, 2]), c))
             except ProtocolError:
                 self.counters["can_errors"] += 1
+            self.send_many(self.buses[rid], burst)
 
     def send_heartbeats(self) -> None:
         for i, rid in enumerate(self.ids):

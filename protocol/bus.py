@@ -81,3 +81,15 @@ def open_bus(interface: str = "auto", channel: str | None = None, *, robot_id: i
 def _fallback(channel: str, **kw) -> can.BusABC:
     from protocol.udp_bus import LoopbackUdpBus   # direct import: works without the entry point
     return LoopbackUdpBus(channel=channel, **kw)
+
+
+def send_burst(bus, msgs, timeout: float | None = None) -> None:
+    """Send ``msgs`` in order: one ``send_many`` call where the bus has one (the fallback
+    packs the burst into one datagram; :class:`protocol.fault_bus.FaultBus` applies its
+    faults frame by frame), else one ``send`` per frame (SocketCAN, python-can's others)."""
+    many = getattr(bus, "send_many", None)
+    if many is not None:
+        many(msgs, timeout)
+        return
+    for msg in msgs:
+        bus.send(msg) if timeout is None else bus.send(msg, timeout)

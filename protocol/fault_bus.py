@@ -34,6 +34,7 @@ from typing import Callable, Iterable, Mapping
 import can
 
 from protocol import can_codec as cc
+from protocol.bus import send_burst
 
 KINDS = ("drop", "delay", "duplicate", "corrupt", "silent")
 _E2E_NODES = (cc.POSE_NODE, cc.STATUS_NODE)
@@ -131,6 +132,21 @@ class FaultBus:
                 self.bus.send(m) if timeout is None else self.bus.send(m, timeout)
             else:
                 heapq.heappush(self._held, (release, next(self._n), "tx", m))
+
+    def send_many(self, msgs, timeout: float | None = None) -> None:
+        """A burst: each frame's faults as in :meth:`send`, the frames that pass now in one
+        burst of the inner bus (never the inner bus's send_many around the faults)."""
+        t = self.time_fn()
+        self._release_due(t)
+        now = []
+        for msg in msgs:
+            for release, m in self._apply(msg, "tx", t):
+                if release < 0:
+                    now.append(m)
+                else:
+                    heapq.heappush(self._held, (release, next(self._n), "tx", m))
+        if now:
+            send_burst(self.bus, now, timeout)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         t = self.time_fn()

@@ -40,13 +40,20 @@ joined and a JSON report when they get the stop frame, id 0x7FF data ``STOP``).
 or from Python: ``can.Bus(interface="formation_udp", channel="robot1")`` /
 ``protocol.bus.open_bus("formation_udp", "robot1")``.
 
-Datagram layout (little-endian): magic ``b"FCAN"``, version u8 (1), flags u8 (bit0 extended id,
-bit1 remote, bit2 error frame, bit3 FD, bit4 BRS, bit5 ESI), dlc u8, data length u8,
-channel hash u32, sender id u64, sequence u32, arbitration id u32, then the data bytes.
+Datagram layout (little-endian): one or more frame records back to back, each: magic
+``b"FCAN"``, version u8 (1), flags u8 (bit0 extended id, bit1 remote, bit2 error frame, bit3
+FD, bit4 BRS, bit5 ESI), dlc u8, data length u8, channel hash u32, sender id u64, sequence u32
+(one per frame), arbitration id u32, then the data bytes.  ``send`` puts one frame in a
+datagram; ``send_many`` packs a burst (a robot's two torque commands, the plant's sensor burst
+of one robot) into as few datagrams as fit in ``MAX_DATAGRAM`` bytes (below the 1500-byte
+MTU of a veth link), in order: every receiver still sees each frame on its own, in the order
+sent, as on a CAN bus, for one system call instead of one per frame.  A datagram with any
+malformed record is counted once and skipped whole.
 """
 
 from __future__ import annotations
 
+import collections
 import itertools
 import os
 import select
@@ -66,6 +73,7 @@ _FD_LENGTHS = {0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64}
 _instance = itertools.count(1)
 DEFAULT_RCVBUF = 4 << 20
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+MAX_DATAGRAM = 1400          # bytes of one send_many datagram (no IP fragmentation on veth)
 
 
 def channel_address(channel: str) -> tuple[str, int]:
@@ -89,33 +97,61 @@ def pack_datagram(msg: can.Message, chan_hash: int, sender: int, seq: int) -> by
                         sender, seq & 0xFFFFFFFF, msg.arbitration_id) + data
 
 
-def unpack_datagram(buf: bytes):
-    """-> (chan_hash, sender, seq, can.Message); raises ValueError on a malformed datagram."""
-    if len(buf) < HEADER_SIZE:
+def _records(buf: bytes):
+    """Split a datagram into records -> [(flags, dlc, chan_hash, sender, seq, arb, data), ...];
+    raises ValueError if any record is malformed."""
+    out = []
+    off, end = 0, len(buf)
+    if end < HEADER_SIZE:
         raise ValueError("short datagram")
-    magic, ver, flags, dlc, n, chan, sender, seq, arb = _HEADER.unpack_from(buf)
-    if magic != MAGIC or ver != VERSION:
-        raise ValueError("bad magic/version")
-    if len(buf) != HEADER_SIZE + n:
+    while off < end:
+        if end - off < HEADER_SIZE:
+            raise ValueError("short record")
+        magic, ver, flags, dlc, n, chan, sender, seq, arb = _HEADER.unpack_from(buf, off)
+        if magic != MAGIC or ver != VERSION:
+            raise ValueError("bad magic/version")
+        off += HEADER_SIZE
+        if end - off < n:
+            raise ValueError("length mismatch")
+        if flags & ~0x3F:
+            raise ValueError("unknown flags")
+        ext, rtr, fd = flags & _F_EXT, flags & _F_RTR, flags & _F_FD
+        if arb > (0x1FFFFFFF if ext else 0x7FF):
+            raise ValueError("arbitration id out of range")
+        if fd:
+            if rtr or n not in _FD_LENGTHS or dlc != n:
+                raise ValueError("bad FD frame")
+        elif rtr:
+            if n != 0 or dlc > 8:
+                raise ValueError("bad remote frame")
+        elif n > 8 or dlc != n:
+            raise ValueError("bad DLC")
+        out.append((flags, dlc, chan, sender, seq, arb, buf[off:off + n]))
+        off += n
+    return out
+
+
+def _message(flags: int, dlc: int, arb: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=arb, is_extended_id=bool(flags & _F_EXT),
+                       is_remote_frame=bool(flags & _F_RTR), is_error_frame=bool(flags & _F_ERR),
+                       is_fd=bool(flags & _F_FD), bitrate_switch=bool(flags & _F_BRS),
+                       error_state_indicator=bool(flags & _F_ESI), dlc=dlc, data=data, check=False)
+
+
+def unpack_datagram(buf: bytes):
+    """A one-frame datagram -> (chan_hash, sender, seq, can.Message); raises ValueError on a
+    malformed datagram or one with more than one record (see :func:`unpack_records`)."""
+    recs = _records(buf)
+    if len(recs) != 1:
         raise ValueError("length mismatch")
-    if flags & ~0x3F:
-        raise ValueError("unknown flags")
-    ext, rtr, fd = bool(flags & _F_EXT), bool(flags & _F_RTR), bool(flags & _F_FD)
-    if arb > (0x1FFFFFFF if ext else 0x7FF):
-        raise ValueError("arbitration id out of range")
-    if fd:
-        if rtr or n not in _FD_LENGTHS or dlc != n:
-            raise ValueError("bad FD frame")
-    elif rtr:
-        if n != 0 or dlc > 8:
-            raise ValueError("bad remote frame")
-    elif n > 8 or dlc != n:
-        raise ValueError("bad DLC")
-    msg = can.Message(arbitration_id=arb, is_extended_id=ext, is_remote_frame=rtr,
-                      is_error_frame=bool(flags & _F_ERR), is_fd=fd,
-                      bitrate_switch=bool(flags & _F_BRS), error_state_indicator=bool(flags & _F_ESI),
-                      dlc=dlc, data=buf[HEADER_SIZE:], check=False)
-    return chan, sender, seq, msg
+    flags, dlc, chan, sender, seq, arb, data = recs[0]
+    return chan, sender, seq, _message(flags, dlc, arb, data)
+
+
+def unpack_records(buf: bytes):
+    """Every frame of a datagram -> [(chan_hash, sender, seq, can.Message), ...]; ValueError."""
+    return [(chan, sender, seq, _message(flags, dlc, arb, data))
+            for flags, dlc, chan, sender, seq, arb, data in _records(buf)]
 
 
 class LoopbackUdpBus(can.BusABC):
@@ -138,6 +174,7 @@ class LoopbackUdpBus(can.BusABC):
         self._sender = (os.getpid() << 24 | next(_instance)) & 0xFFFFFFFFFFFFFFFF
         self._seq = 0
         self._peers: dict[int, int] = {}
+        self._rxq: collections.deque = collections.deque()   # frames of a multi-frame datagram
         self.stats = {"sent": 0, "received": 0, "malformed": 0, "foreign": 0, "lost": 0, "own": 0}
 
         ifindex = socket.if_nametoindex(ifname)
@@ -170,7 +207,26 @@ class LoopbackUdpBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._seq = (self._seq + 1) & 0xFFFFFFFF
-        dgram = pack_datagram(msg, self._chan, self._sender, self._seq)
+        self._sendto(pack_datagram(msg, self._chan, self._sender, self._seq), timeout)
+        self.stats["sent"] += 1
+
+    def send_many(self, msgs, timeout: float | None = None) -> None:
+        """Send a burst of frames in order, packed into as few datagrams as fit (module doc)."""
+        parts: list[bytes] = []
+        size = 0
+        for msg in msgs:
+            self._seq = (self._seq + 1) & 0xFFFFFFFF
+            rec = pack_datagram(msg, self._chan, self._sender, self._seq)
+            if parts and size + len(rec) > MAX_DATAGRAM:
+                self._sendto(b"".join(parts), timeout)
+                parts, size = [], 0
+            parts.append(rec)
+            size += len(rec)
+            self.stats["sent"] += 1
+        if parts:
+            self._sendto(b"".join(parts), timeout)
+
+    def _sendto(self, dgram: bytes, timeout: float | None) -> None:
         try:
             self._sock.sendto(dgram, (self.group, self.port))
         except BlockingIOError:
@@ -178,9 +234,10 @@ class LoopbackUdpBus(can.BusABC):
             if not select.select([], [self._sock], [], timeout)[1]:
                 raise can.CanOperationError("formation_udp: send timed out") from None
             self._sock.sendto(dgram, (self.group, self.port))
-        self.stats["sent"] += 1
 
     def _recv_internal(self, timeout: float | None):
+        if self._rxq:
+            return self._rxq.popleft(), False
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             try:
@@ -195,29 +252,36 @@ class LoopbackUdpBus(can.BusABC):
                     return None, False
                 continue
             try:
-                chan, sender, seq, msg = unpack_datagram(buf)
+                recs = _records(buf)
             except (ValueError, struct.error):
                 self.stats["malformed"] += 1
                 continue
-            if chan != self._chan:
-                self.stats["foreign"] += 1
-                continue
-            if sender == self._sender:
-                if not self.receive_own_messages:
+            now = time.time()
+            for flags, dlc, chan, sender, seq, arb, data in recs:
+                if chan != self._chan:
+                    self.stats["foreign"] += 1
                     continue
-                self.stats["own"] += 1
-                msg.is_rx = False
-            else:
-                last = self._peers.get(sender)
-                if last is not None:
-                    gap = (seq - last - 1) & 0xFFFFFFFF
-                    if gap < 0x80000000:
-                        self.stats["lost"] += gap
-                self._peers[sender] = seq
-                self.stats["received"] += 1
-            msg.timestamp = time.time()
-            msg.channel = self.channel
-            return msg, False
+                own = sender == self._sender
+                if own:
+                    if not self.receive_own_messages:
+                        continue             # (no can.Message built for our own frames)
+                    self.stats["own"] += 1
+                else:
+                    last = self._peers.get(sender)
+                    if last is not None:
+                        gap = (seq - last - 1) & 0xFFFFFFFF
+                        if gap < 0x80000000:
+                            self.stats["lost"] += gap
+                    self._peers[sender] = seq
+                    self.stats["received"] += 1
+                msg = _message(flags, dlc, arb, data)
+                if own:
+                    msg.is_rx = False
+                msg.timestamp = now
+                msg.channel = self.channel
+                self._rxq.append(msg)
+            if self._rxq:
+                return self._rxq.popleft(), False
 
     def shutdown(self) -> None:
         if not self._is_shutdown:

@@ -209,3 +209,27 @@ def test_velocity_predictor_follows_the_commanded_torques():
     assert pred.stale == 25
     assert v == pytest.approx(plant.state[0, 3], abs=1e-9)
     assert w == pytest.approx(plant.state[0, 4], abs=1e-9)
+
+
+def test_send_many_applies_the_faults_frame_by_frame():
+    from protocol.bus import send_burst
+    t = [1.5]
+
+    class ManyBus(FakeBus):
+        bursts: list = []
+
+        def send_many(self, msgs, timeout=None):
+            self.bursts.append(list(msgs))
+
+    inner = ManyBus()
+    bus = FaultBus(inner, [fault("duplicate", direction="tx"), fault("silent", start=3.0, direction="tx")],
+                   time_fn=lambda: t[0])
+    a, b = cc.set_input_torque(2, 0.1), cc.set_input_torque(3, 0.2)
+    send_burst(bus, [a, b])                           # FaultBus.send_many, not the inner one
+    assert inner.bursts == [[a, a, b, b]] and bus.counts == {"tx_duplicate": 2}
+    t[0] = 3.5
+    send_burst(bus, [a, b])
+    assert len(inner.bursts) == 1 and bus.counts["tx_silent"] == 2
+    plain = FakeBus()                                 # a bus without send_many: frame by frame
+    send_burst(plain, [a, b])
+    assert plain.tx == [a, b]

@@ -210,3 +210,50 @@ def test_open_bus_auto_prefers_socketcan_when_the_interface_exists(monkeypatch, 
     assert calls == [{"interface": "socketcan", "channel": "vcan4"}]
     lines = [r.getMessage() for r in caplog.records if r.name == "protocol.bus"]
     assert len(lines) == 1 and "socketcan" in lines[0] and "vcan4" in lines[0]
+
+
+def test_send_many_delivers_each_frame_in_order_in_one_datagram(buses, request):
+    ch = _chan(request.node.name)
+    tx, rx = buses(ch), buses(ch)
+    tx.send_many(FRAMES[:3])
+    got = [rx.recv(timeout=2.0) for _ in range(3)]
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == \
+        [(f.arbitration_id, bytes(f.data)) for f in FRAMES[:3]]
+    assert rx.recv(timeout=0.05) is None and tx.recv(timeout=0.05) is None   # not its own
+    assert rx.stats["received"] == 3 and rx.stats["lost"] == 0 and tx.stats["sent"] == 3
+    # one datagram on the wire: three records back to back, each with its own sequence
+    recs = udp_bus.unpack_records(b"".join(pack_datagram(f, 1, 2, i) for i, f in enumerate(FRAMES[:3])))
+    assert [seq for _, _, seq, _ in recs] == [0, 1, 2]
+    with pytest.raises(ValueError):                        # unpack_datagram: one frame only
+        unpack_datagram(b"".join(pack_datagram(f, 1, 2, 0) for f in FRAMES[:2]))
+
+
+def test_send_many_splits_below_the_datagram_limit(buses, request, monkeypatch):
+    ch = _chan(request.node.name)
+    tx, rx = buses(ch), buses(ch)
+    sizes = []
+    real = tx._sendto
+    monkeypatch.setattr(tx, "_sendto", lambda d, t: (sizes.append(len(d)), real(d, t)))
+    burst = [can.Message(arbitration_id=i, data=bytes(8), is_extended_id=False) for i in range(100)]
+    tx.send_many(burst)
+    assert len(sizes) > 1 and max(sizes) <= udp_bus.MAX_DATAGRAM
+    assert [rx.recv(timeout=2.0).arbitration_id for _ in burst] == list(range(100))
+    assert rx.stats["lost"] == 0
+
+
+def test_a_malformed_record_drops_its_datagram_counted_once(buses, request):
+    ch = _chan(request.node.name)
+    rx = buses(ch)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+        h = udp_bus.channel_hash(ch)
+        good = pack_datagram(FRAMES[0], h, 9, 1)
+        tx.sendto(good + good[:-1], (rx.group, rx.port))     # second record truncated
+        tx.sendto(pack_datagram(FRAMES[2], h, 9, 3), (rx.group, rx.port))
+        m = rx.recv(timeout=2.0)
+    finally:
+        tx.close()
+    assert m is not None and m.arbitration_id == FRAMES[2].arbitration_id
+    assert rx.stats["malformed"] == 1 and rx.stats["received"] == 1
