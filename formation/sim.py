@@ -19,7 +19,7 @@ from .core.dynamics import Plant
 from .core.leader_estimate import LeaderEstimate
 from .core.link import Link, LinkSpec, link_seed
 from .core.slot import SENSE_RANGE
-from .core.world import Obstacles
+from .core.world import Obstacles, obstacle_rows
 from .report import rows_from_grid
 
 SETTLE = 1.0    # s every robot must stay done before the run ends early
@@ -28,16 +28,20 @@ STATE_FIELDS = ("x", "y", "theta", "v", "w")          # the plant's state column
 
 
 def _neighbours(xy: np.ndarray, pts: list, reach: float) -> list[list]:
-    """For each robot, the positions of the others within ``reach`` (per axis)."""
+    """For each robot, the positions of the others within ``reach`` (per axis), in robot
+    order."""
     n = len(pts)
     if n <= 8:
         return [pts[:i] + pts[i + 1:] for i in range(n)]
-    close = np.abs(xy[:, None, :] - xy[None, :, :]).max(axis=2) < reach
+    x, y = xy[:, 0], xy[:, 1]
+    close = (np.abs(x[:, None] - x[None, :]) < reach) & (np.abs(y[:, None] - y[None, :]) < reach)
     np.fill_diagonal(close, False)
-    out: list[list] = [[] for _ in range(n)]
-    rows, cols = np.nonzero(close)
-    for i, j in zip(rows.tolist(), cols.tolist()):
-        out[i].append(pts[j])
+    cols = np.nonzero(close)[1].tolist()        # row by row, each row's columns ascending
+    out: list[list] = []
+    k = 0
+    for count in close.sum(axis=1).tolist():
+        out.append([pts[j] for j in cols[k:k + count]])
+        k += count
     return out
 
 
@@ -74,28 +78,28 @@ def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
                 links[r.id] = Link(spec, seed=link_seed(scn, r.id))
                 beliefs[r.id] = LeaderEstimate(scn.follower["staleness_limit"],
                                                scn.follower["prediction"])
+    steps = [(i, agents[r.id], li, links.get(r.id), beliefs.get(r.id)) for i, r, li in order]
     settled_since: float | None = None
     t0 = time.perf_counter()
     last_print = t0
     k = 0
     for k in range(n_ticks):
         t = k * dt
-        obstacles = world.at(t)
+        obstacles = obstacle_rows(world.at(t))     # converted once for all the agents
         s = plant.state
         rows = s.tolist()
-        states = [State(*row) for row in rows]
+        states = list(map(State._make, rows))
         neighbours = _neighbours(s[:, :2], [r[:2] for r in rows], near_range)
         out = [None] * n
         all_done = True
-        for i, spec, li in order:
+        for i, agent, li, link, belief in steps:
             leader = states[li] if li is not None else None
-            if spec.id in links:
-                link, belief = links[spec.id], beliefs[spec.id]
+            if link is not None:
                 link.push(t, (k, t, leader))
                 for seq, stamp, sample in link.pop_ready(t):
                     belief.receive(seq, stamp, sample)
                 leader = belief.estimate(t)
-            cmd = agents[spec.id].step(t, states[i], leader, obstacles, neighbours[i])
+            cmd = agent.step(t, states[i], leader, obstacles, neighbours[i])
             ref = cmd.ref
             out[i] = (cmd.tau_right, cmd.tau_left, ref.x, ref.y, ref.theta, cmd.s1, cmd.s2)
             all_done &= cmd.done

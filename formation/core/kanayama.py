@@ -3,10 +3,13 @@ from __future__ import annotations
 
 import math
 
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+
 
 def wrap(a: float) -> float:
     """Angle wrapped to [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+    return (a + _PI) % _TWO_PI - _PI
 
 
 def tracking_error(x_r, y_r, th_r, x, y, th):

@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 
 from .kanayama import wrap
+from .world import obstacle_rows
 
 HORIZON = 3.0            # s, look-ahead for moving obstacles
 ANGULAR_ACCEL = 2.0      # rad/s^2, reference angular-acceleration limit
@@ -51,7 +52,9 @@ class LeaderPlanner:
         self.arrived = False
 
     def field(self, obstacles) -> tuple[float, float]:
-        """Desired Cartesian velocity u (m/s) at the reference position (eq. 9 + vortex)."""
+        """Desired Cartesian velocity u (m/s) at the reference position (eq. 9 + vortex).
+
+        ``obstacles``: an ``Obstacles.at(t)`` tuple or its ``obstacle_rows``."""
         c = self.cfg
         ex, ey = self.gx - self.x, self.gy - self.y
         dist = math.hypot(ex, ey)
@@ -63,9 +66,8 @@ class LeaderPlanner:
         rx = ry = 0.0            # sum of repulsive (radial) forces
         side = 0.0               # which side of the goal line the active obstacles lie on
         active = False
-        centers, radii, vels = obstacles
         vx, vy = self.v * math.cos(self.theta), self.v * math.sin(self.theta)
-        for (cx, cy), ro, (ovx, ovy) in zip(centers.tolist(), radii.tolist(), vels.tolist()):
+        for cx, cy, ro, ovx, ovy in obstacle_rows(obstacles):
             if ovx or ovy:       # moving: position at closest approach within the horizon
                 px, py = cx - self.x, cy - self.y
                 dvx, dvy = ovx - vx, ovy - vy

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 
 from .kanayama import wrap
+from .world import obstacle_rows
 
 GAMMA = 1.5             # 1/s, barrier rate
 ANGULAR_ACCEL = 2.0     # rad/s^2 (the robot itself manages ~4 at full torque)
@@ -86,41 +87,56 @@ class FollowerPlanner:
             rate = (vx * ay - vy * ax) / sp2
         return leader.x + rx, leader.y + ry, vx, vy, rate
 
-    def _barrier(self, ux, uy, cx, cy, reach, ovx, ovy):
-        """Apply one barrier condition; reach = obstacle radius + own body + margin."""
-        dx, dy = self.x - cx, self.y - cy
-        dc = math.hypot(dx, dy)
-        h = dc - reach
-        if h > SENSE_RANGE or dc < 1e-9:
-            return ux, uy
-        nx, ny = dx / dc, dy / dc
-        rate = nx * (ux - ovx) + ny * (uy - ovy)
-        need = -GAMMA * h
-        if rate < need:
-            ux += (need - rate) * nx
-            uy += (need - rate) * ny
-            self.filtered = True
-        return ux, uy
-
     def desired_velocity(self, motion, obstacles, neighbours) -> tuple[float, float]:
-        """u = slot velocity + k_slot (slot - reference), then the safety filter."""
+        """u = slot velocity + k_slot (slot - reference), then the safety filter.
+
+        ``obstacles``: an ``Obstacles.at(t)`` tuple or its ``obstacle_rows``;
+        ``neighbours``: (K, 2) xy of the other robots, an array or a list of pairs.
+        Obstacles and robots near the reference (per axis) each give one barrier
+        condition; the conditions are applied in that order, each to the u left by the
+        previous one (so the order is part of the result)."""
         sx, sy, fvx, fvy, _ = motion
         x, y = self.x, self.y
         ux = fvx + self.k_slot * (sx - x)
         uy = fvy + self.k_slot * (sy - y)
-        self.filtered = False
         margin, body = self.margin, self.body
         far = body + margin + SENSE_RANGE
-        centers, radii, vels = obstacles
-        for (cx, cy), ro, (ovx, ovy) in zip(centers.tolist(), radii.tolist(), vels.tolist()):
-            if abs(cx - x) < ro + far and abs(cy - y) < ro + far:
-                ux, uy = self._barrier(ux, uy, cx, cy, ro + body + margin, ovx, ovy)
+        # (dx, dy, reach, ovx, ovy): reference minus centre; reach = radius + body + margin
+        near = []
+        for cx, cy, ro, ovx, ovy in obstacle_rows(obstacles):
+            box = ro + far
+            dx = x - cx
+            if abs(dx) < box:
+                dy = y - cy
+                if abs(dy) < box:
+                    near.append((dx, dy, ro + body + margin, ovx, ovy))
         if neighbours is not None:
-            pairs = neighbours.tolist() if hasattr(neighbours, "tolist") else neighbours
+            pairs = neighbours
+            if not isinstance(pairs, list) and hasattr(pairs, "tolist"):    # numpy (K, 2)
+                pairs = pairs.tolist()
             reach = 2 * body + margin
+            box = reach + SENSE_RANGE
             for nx, ny in pairs:
-                if abs(nx - x) < reach + SENSE_RANGE and abs(ny - y) < reach + SENSE_RANGE:
-                    ux, uy = self._barrier(ux, uy, nx, ny, reach, 0.0, 0.0)
+                dx = x - nx
+                if abs(dx) < box:
+                    dy = y - ny
+                    if abs(dy) < box:
+                        near.append((dx, dy, reach, 0.0, 0.0))
+        filtered = False
+        hypot = math.hypot
+        for dx, dy, reach, ovx, ovy in near:     # the barrier conditions
+            dc = hypot(dx, dy)
+            h = dc - reach
+            if h > SENSE_RANGE or dc < 1e-9:
+                continue
+            nx, ny = dx / dc, dy / dc
+            rate = nx * (ux - ovx) + ny * (uy - ovy)
+            need = -GAMMA * h
+            if rate < need:                      # the smallest push along n
+                ux += (need - rate) * nx
+                uy += (need - rate) * ny
+                filtered = True
+        self.filtered = filtered
         return ux, uy
 
     def hold(self, dt: float):

@@ -18,3 +18,14 @@ class Obstacles:
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(centres (M, 2), radii (M,), velocities (M, 2)) at time t."""
         return self.centers + self.velocities * t, self.radii, self.velocities
+
+
+def obstacle_rows(obstacles) -> list[tuple[float, float, float, float, float]]:
+    """``(cx, cy, radius, vx, vy)`` per obstacle, plain floats, from an ``Obstacles.at(t)``
+    tuple of arrays.  A list is taken to be such rows already and returned as it is, so a
+    caller that steps many agents on the same obstacles converts them once per tick."""
+    if isinstance(obstacles, list):
+        return obstacles
+    centers, radii, vels = obstacles
+    return [(cx, cy, ro, ovx, ovy) for (cx, cy), ro, (ovx, ovy)
+            in zip(centers.tolist(), radii.tolist(), vels.tolist())]
