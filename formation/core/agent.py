@@ -75,6 +75,7 @@ class Agent:
             self.planner = FollowerPlanner(spec.start, spec.separation, spec.bearing,
                                            follower_cfg, params.body_radius,
                                            params.castor_offset, reach=leader_reach)
+        self.gains = (control["k1"], control["k2"], control["k3"])     # Kanayama, eq. (20)
         self.smc = SlidingModeController(params, control["beta"], control["k_v"],
                                          control["k_w"], control["epsilon"],
                                          control["switching"], control["anti_windup"])
@@ -98,23 +99,24 @@ class Agent:
         brings its reference to a controlled stop and rejoins once a leader is given."""
         dt = 0.0 if self.last_t is None else max(0.0, t - self.last_t)
         self.last_t = t
+        x, y, th, v, w = own
+        planner = self.planner
         if self.role == "leader":
-            xr, yr, thr, vr, wr = self.planner.step(obstacles, dt)
-            done = (self.planner.arrived and abs(own.v) < REST_SPEED and abs(own.w) < REST_SPEED
-                    and math.hypot(own.x - self.planner.gx, own.y - self.planner.gy)
-                    <= self.goal_tolerance)
+            xr, yr, thr, vr, wr = planner.step(obstacles, dt)
+            done = (planner.arrived and abs(v) < REST_SPEED and abs(w) < REST_SPEED
+                    and math.hypot(x - planner.gx, y - planner.gy) <= self.goal_tolerance)
         else:
             if leader is None:            # no usable leader pose: controlled stop
-                xr, yr, thr, vr, wr = self.planner.hold(dt)
+                xr, yr, thr, vr, wr = planner.hold(dt)
                 done = False
             else:
-                xr, yr, thr, vr, wr = self.planner.step(leader, obstacles, neighbours, dt)
-                sx, sy = self.planner.slot_xy
-                done = (abs(own.v) < REST_SPEED and abs(own.w) < REST_SPEED
+                xr, yr, thr, vr, wr = planner.step(leader, obstacles, neighbours, dt)
+                sx, sy = planner.slot_xy
+                done = (abs(v) < REST_SPEED and abs(w) < REST_SPEED
                         and abs(leader.v) < REST_SPEED
-                        and math.hypot(own.x - sx, own.y - sy) <= SLOT_TOLERANCE)
-        c = self.control
-        e1, e2, e3 = tracking_error(xr, yr, thr, own.x, own.y, own.theta)   # (17)
-        v_c, w_c = kanayama(e1, e2, e3, vr, wr, c["k1"], c["k2"], c["k3"])   # (20)
-        tau_r, tau_l, s1, s2 = self.smc.step(v_c, w_c, own.v, own.w, dt)    # (55)
+                        and math.hypot(x - sx, y - sy) <= SLOT_TOLERANCE)
+        k1, k2, k3 = self.gains
+        e1, e2, e3 = tracking_error(xr, yr, thr, x, y, th)                 # (17)
+        v_c, w_c = kanayama(e1, e2, e3, vr, wr, k1, k2, k3)                # (20)
+        tau_r, tau_l, s1, s2 = self.smc.step(v_c, w_c, v, w, dt)          # (55)
         return Command(tau_r, tau_l, State(xr, yr, thr, vr, wr), s1, s2, done)

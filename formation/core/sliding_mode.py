@@ -30,6 +30,7 @@ class SlidingModeController:
     def __init__(self, params: RobotParams, beta: float, k_v: float, k_w: float,
                  epsilon: float, switching: str = "sat", anti_windup: bool = True):
         self.Einv = input_matrix_inverse(params).tolist()
+        (self._m11, self._m12), (self._m21, self._m22) = self.Einv
         self.tau_max = params.max_wheel_torque
         self.beta, self.k_v, self.k_w, self.eps = beta, k_v, k_w, epsilon
         self.switch = sat if switching == "sat" else sgn
@@ -51,13 +52,12 @@ class SlidingModeController:
         self.prev_vc = (v_c, w_c)
         e1, e2 = v_c - v, w_c - w                   # (38)
         iv, iw = self.int_v + e1 * dt, self.int_w + e2 * dt
-        b = self.beta
+        b, eps, switch = self.beta, self.eps, self.switch
         s1, s2 = e1 + b * iv, e2 + b * iw           # (40)
-        a1 = dv_c + b * e1 + self.k_v * self.switch(s1, self.eps)
-        a2 = dw_c + b * e2 + self.k_w * self.switch(s2, self.eps)
-        (m11, m12), (m21, m22) = self.Einv
-        tau_r = m11 * a1 + m12 * a2                 # (55)
-        tau_l = m21 * a1 + m22 * a2
+        a1 = dv_c + b * e1 + self.k_v * switch(s1, eps)
+        a2 = dw_c + b * e2 + self.k_w * switch(s2, eps)
+        tau_r = self._m11 * a1 + self._m12 * a2     # (55)
+        tau_l = self._m21 * a1 + self._m22 * a2
         lim = self.tau_max
         saturated = abs(tau_r) > lim or abs(tau_l) > lim
         if not (saturated and self.anti_windup):
