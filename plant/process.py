@@ -94,7 +94,7 @@ class PlantProcess:
         self.fd_bus = {bus.fileno(): (rid, bus) for rid, bus in buses.items()}
         self.counters = {"can_rx": 0, "can_tx": 0, "can_errors": 0, "decode_errors": 0,
                          "foreign_frames": 0, "robot_status_rx": 0, "watchdog_trips": 0, "estops": 0,
-                         "sensor_late": 0, "wakes": 0, "physics_steps": 0}
+                         "sensor_late": 0, "wakes": 0, "physics_steps": 0, "zenoh_errors": 0}
         self.rejects = Rejects("plant")              # bad frames per kind, logged once per kind
         self.t0: float | None = None
         self.t_phys: float | None = None                # clock time the physics state is at
@@ -256,8 +256,8 @@ class PlantProcess:
         self.world_seq += 1
         try:
             self.pub_world.put(Obstacles.from_arrays(self.world_seq, now, t, c, r, v).encode())
-        except Exception:
-            self.counters["can_errors"] += 0
+        except Exception:                     # a closing session must not stop the physics
+            self.counters["zenoh_errors"] += 1
 
     def publish_truth(self, now: float) -> None:
         t = (self.t_phys - self.t0) if self.t_phys is not None else 0.0
@@ -267,7 +267,7 @@ class PlantProcess:
             self.pub_truth.put(Truth(self.truth_seq, max(now, 0.0), t, tuple(self.ids),
                                      self.plant.state.tolist()).encode())
         except Exception:
-            pass
+            self.counters["zenoh_errors"] += 1
 
     # --- main loop -----------------------------------------------------------------------
     def run(self) -> None:
