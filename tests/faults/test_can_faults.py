@@ -129,3 +129,49 @@ probability = 0.5
     assert c[1]["can_fault_rx_duplicate"] > 500 and c[1].get("rej_fix_repeated", 0) > 100
     assert max(rms.values()) <= 0.05
     assert sf["collisions"] == 0
+
+
+def test_silent_commands_trip_the_watchdog_then_the_robot_rearms_and_rejoins(stack):
+    """Robot 2's transmitter goes silent (tx): no torque reaches its axes, so the plant's
+    watchdog zeroes them within its timeout; the robot still hears the tripped heartbeats,
+    and once its frames get through again it re-arms the axes and is in its slot.  (On the
+    straight run at 3-4 s the unpowered robot coasts at its speed - the plant has no
+    friction - so the slot error stays small; what is asserted is the torque path.)"""
+    f_start, silent_for = 3.0, 1.0
+    s = stack(f"""
+[[can_faults]]
+robot = 2
+kind = "silent"
+direction = "tx"
+start = {f_start}
+duration = {silent_for}
+""")
+    s.start(run_until=1.0)
+    f_end = f_start + silent_for
+    s.wait_time(f_end + 8.0, timeout=(f_end + 8.0) / SPEED + 10)
+    last = s.latest_status(2)
+    rcs = s.stop()
+    assert set(rcs.values()) == {0}, rcs
+    t, state, tau, ids = s.plant_record()
+    i = ids.index(2)
+    wd = s.scn.plant["watchdog_timeout"]
+    zero = np.all(tau[:, i] == 0.0, axis=1)
+    t_zero = first_time(t, zero, f_start)
+    t_torque = first_time(t, ~zero, f_end)            # torque applied again: re-armed
+    fe = formation_error(s.scn, state, ids)
+    gap = float(np.max(fe[2][(t >= f_start) & (t < f_end + 0.5)]))
+    rejoin = first_time(t, fe[2] < 0.1, t_torque)
+    sf = safety(s.scn, state)
+    tp = s.timing("plant")
+    c = {k: v for k, v in last.counters.items() if k.startswith(("can_fault", "watchdog", "hold"))}
+    print(f"\nrobot 2 tx silent {silent_for} s: plant torque zero {t_zero - f_start:.3f} s after the "
+          f"start (watchdog {wd} s), applied again {t_torque - f_end:.3f} s after the end, slot error "
+          f"up to {gap:.2f} m, in slot {rejoin - t_torque:.2f} s after; plant watchdog trips "
+          f"{tp['counters']['watchdog_trips']}; {c}; {sf}")
+    assert t_zero - f_start <= wd + 2 * s.T
+    assert np.all(zero[(t > f_start + wd + 2 * s.T) & (t < f_end)])    # zero while silent
+    assert tp["counters"]["watchdog_trips"] >= 2
+    assert c["can_fault_tx_silent"] > 0 and c["watchdog_rearms"] >= 1
+    assert t_torque - f_end <= 0.3                    # the next heartbeat (10 Hz) + arming
+    assert rejoin is not None and rejoin - t_torque <= 8.0
+    assert sf["collisions"] == 0
