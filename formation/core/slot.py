@@ -172,17 +172,20 @@ class FollowerPlanner:
         return self._advance(v_des, w_des, dt)
 
     def _advance(self, v_des: float, w_des: float, dt: float):
+        v, w, th = self.v, self.w, self.theta
+        max_speed, reach = self.max_speed, self.reach
         w_max = self.max_turn_rate
-        if self.reach > 0:      # keep the slots of our own followers followable
-            w_max = min(w_max, max(0.5, (self.max_speed - self.v) / self.reach))
-        v_des = min(self.max_speed, max(0.0, v_des))
+        if reach > 0:           # keep the slots of our own followers followable
+            w_max = min(w_max, max(0.5, (max_speed - v) / reach))
+        v_des = min(max_speed, max(0.0, v_des))
         w_des = min(w_max, max(-w_max, w_des))
         dv = self.max_accel * dt
         dw = self.angular_accel * dt
-        self.v += min(dv, max(-dv, v_des - self.v))
-        self.w += min(dw, max(-dw, w_des - self.w))
-        th_mid = self.theta + 0.5 * self.w * dt
-        self.x += self.v * math.cos(th_mid) * dt
-        self.y += self.v * math.sin(th_mid) * dt
-        self.theta = wrap(self.theta + self.w * dt)
-        return self.x, self.y, self.theta, self.v, self.w
+        v += min(dv, max(-dv, v_des - v))
+        w += min(dw, max(-dw, w_des - w))
+        th_mid = th + 0.5 * w * dt
+        self.x = x = self.x + v * math.cos(th_mid) * dt
+        self.y = y = self.y + v * math.sin(th_mid) * dt
+        self.theta = th = wrap(th + w * dt)
+        self.v, self.w = v, w
+        return x, y, th, v, w
