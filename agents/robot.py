@@ -715,9 +715,12 @@ def run(args) -> int:
         robot.warm_up()
         if robot.arm_and_wait_start():
             if os.environ.get("FORMATION_PROFILE"):         # developer aid: cProfile the loop
-                import cProfile
-                cProfile.runctx("robot.run()", globals(), {"robot": robot},
-                                f"{os.environ['FORMATION_PROFILE']}.robot{args.id}")
+                import cProfile                             # (CPU time of the loop's thread)
+                prof = cProfile.Profile(time.thread_time)
+                try:
+                    prof.runcall(robot.run)
+                finally:
+                    prof.dump_stats(f"{os.environ['FORMATION_PROFILE']}.robot{args.id}")
             else:
                 robot.run()
         if robot.exit_reason == "fault":

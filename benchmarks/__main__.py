@@ -16,8 +16,9 @@ scale                 largest N of plant + N robot processes at       target 20;
                       (benchmarks.scale)
 simulator speed       real-time factor of ``formation simulate``      bare plant integration
                       for 3, 10, 50, 200 robots (benchmarks.sim_speed)
-codec and bus         cantools encode+decode per frame; fallback      hand-packed struct frame;
-                      bus loss-free rate; CAN bus load                one robot's frames/s
+codec and bus         encode+decode per frame (the codec compiled     hand-packed struct frame;
+                      from formation.dbc); fallback bus loss-free     cantools' own codec;
+                      rate; CAN bus load                              one robot's frames/s
 ====================  =============================================  ==========================
 
 The loop-timing and raw-Zenoh processes run at the scheduling policy ``formation launch``
@@ -78,6 +79,18 @@ def codec_bus(quick: bool) -> dict:
     t2 = time.perf_counter()
     base = {"encode_us": (t1 - t0) / n * 1e6, "decode_us": (t2 - t1) / n * 1e6}
     base["sum_us"] = base["encode_us"] + base["decode_us"]
+    # and cantools' own generic codec on the same frame (what can_codec.Layout replaces)
+    ref_name, ref_values = c.NAME_SET_INPUT_TORQUE, {"Input_Torque": 0.75}
+    t0 = time.perf_counter()
+    for _ in range(n):
+        msg = can.Message(arbitration_id=node << 5 | 0x0E, data=c.reference_encode(ref_name, ref_values),
+                          is_extended_id=False)
+    t1 = time.perf_counter()
+    for _ in range(n):
+        _ = c.reference_decode(ref_name, msg.data)
+    t2 = time.perf_counter()
+    ref = {"encode_us": (t1 - t0) / n * 1e6, "decode_us": (t2 - t1) / n * 1e6}
+    ref["sum_us"] = ref["encode_us"] + ref["decode_us"]
     torque = rows[c.NAME_SET_INPUT_TORQUE]
 
     streams = robot_traffic(100.0)
@@ -94,8 +107,9 @@ def codec_bus(quick: bool) -> dict:
             first_loss = achieved
     load = {f"{b // 1000}k": bus_load(streams, b) for b in BITRATES}
     return {
-        "codec_us": rows, "codec_baseline_struct_us": base,
+        "codec_us": rows, "codec_baseline_struct_us": base, "codec_cantools_us": ref,
         "set_input_torque_ratio": torque["sum_us"] / base["sum_us"],
+        "set_input_torque_vs_cantools": torque["sum_us"] / ref["sum_us"],
         "codec_mean_sum_us": float(np.mean([r["sum_us"] for r in rows.values()])),
         "fallback_bus": {"steps": steps, "loss_free_fps": best, "first_loss_fps": first_loss,
                          "robot_fps": frames_per_robot, "headroom_robots": best / frames_per_robot},
@@ -256,6 +270,9 @@ def summary(res: dict) -> list[dict]:
     b = cb["codec_baseline_struct_us"]
     add("Set_Input_Torque encode+decode (us/frame)", f"{t['sum_us']:.1f}",
         f"{b['sum_us']:.1f} (struct by hand)", f"{cb['set_input_torque_ratio']:.1f}x", "", None)
+    if "codec_cantools_us" in cb:
+        add("  the same frame through cantools' own codec (us/frame)", f"{cb['codec_cantools_us']['sum_us']:.1f}",
+            "", f"{cb['set_input_torque_vs_cantools']:.2f}x ours/cantools", "", None)
     add("all CAN messages encode+decode, mean (us/frame)", f"{cb['codec_mean_sum_us']:.1f}", "", "", "", None)
     fb = cb["fallback_bus"]
     add("fallback bus loss-free rate (frames/s)", f"{fb['loss_free_fps']:.0f}",

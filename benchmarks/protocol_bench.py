@@ -1,7 +1,8 @@
 """CAN protocol benchmark: ``python -m benchmarks.protocol_bench [--quick]``.
 
 Prints
-1. encode + decode cost per frame of every CAN message (cantools through formation.dbc);
+1. encode + decode cost per frame of every CAN message (protocol.can_codec, compiled from
+   formation.dbc as cantools reads it);
 2. round-trip latency (p50 / p99) of the loopback UDP fallback bus between two processes
    (this process <-> an ``echo`` peer process);
 3. the fallback bus's loss-free rate: frames/s sent to a ``sink`` peer process, stepping the
@@ -138,7 +139,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     n_codec, n_rtt, step_s = (500, 300, 0.2) if a.quick else (5000, 3000, 0.5)
 
-    print("== CAN codec (cantools via formation.dbc), per frame ==")
+    print("== CAN codec (protocol.can_codec, compiled from formation.dbc), per frame ==")
     print(f"{'message':<24}{'encode us':>10}{'decode us':>10}{'sum us':>9}")
     for name, enc, dec in _codec_costs(n_codec):
         print(f"{name:<24}{enc:>10.1f}{dec:>10.1f}{enc + dec:>9.1f}")

@@ -24,6 +24,14 @@ cmd   message                DLC    signals (byte offset)                       
 0x18  Clear_Errors           1      identify u8 (0)                                host->axis
 ====  =====================  =====  =============================================  =========
 
+The layouts are cantools' reading of the DBC; the bytes are packed by :class:`Layout`, compiled
+from it at import (integer shifts and ``struct`` for the DBC's little-endian signals, cantools'
+own scaling and strict range rules), about six times cheaper per frame than cantools'
+generic codec on the control loop's hot path.  ``reference_encode`` / ``reference_decode``
+are cantools' codec itself; the tests hold the two byte for byte equal (random values in
+and out of range, random payloads), and the firmware-parity test holds the C codec that
+cantools generates equal to them.
+
 The DLC is the one the byte layout needs (ODrive's own DBC pads every message to 8 bytes; the
 firmware reads only the documented bytes).  ``decode`` insists on exactly this DLC.
 
@@ -91,6 +99,7 @@ ODrive's ``AxisState``), ``CONTROL_MODE_TORQUE_CONTROL = 1``, ``INPUT_MODE_PASST
 from __future__ import annotations
 
 import math
+import struct
 from pathlib import Path
 
 import can
@@ -210,6 +219,94 @@ def _crc_byte(msg) -> int:
 _CRC_BYTE = {name: _crc_byte(DB.get_message_by_name(name)) for name in _E2E_NAMES}
 
 
+class Layout:
+    """One DBC message's codec, compiled from cantools' reading of the DBC: every signal is
+    little-endian (``@1``), so the payload is one little-endian integer and each signal a
+    bit field of it; float signals are IEEE-754 bit patterns (``struct``).  Scaling is the
+    signal's own cantools conversion; encoding applies cantools' strict rules (every signal
+    given and no other, scaled value within [minimum, maximum] +- 1e-6 LSB)."""
+
+    _FLOAT = {32: struct.Struct("<f"), 64: struct.Struct("<d")}
+
+    def __init__(self, dbmsg):
+        self.name = dbmsg.name
+        self.length = dbmsg.length
+        self.names = frozenset(sig.name for sig in dbmsg.signals)
+        self.signals = []
+        for sig in dbmsg.signals:
+            if sig.byte_order != "little_endian" or sig.multiplexer_ids or \
+                    (sig.conversion.is_float and sig.length not in self._FLOAT):
+                raise ValueError(f"{dbmsg.name}.{sig.name}: only plain little-endian signals")
+            tol = abs(sig.conversion.scale) * 1e-6
+            lo = None if sig.minimum is None else sig.minimum - tol
+            hi = None if sig.maximum is None else sig.maximum + tol
+            self.signals.append((sig.name, sig.start, sig.length, (1 << sig.length) - 1,
+                                 sig.is_signed, sig.conversion.is_float and self._FLOAT[sig.length],
+                                 sig.conversion, lo, hi))
+        # decode-side range rule (cantools does not check on decode): floats finite, the
+        # rest within [minimum, maximum] +- half an LSB; "Reserved" is not passed on
+        self.checks = []
+        for sig in dbmsg.signals:
+            if sig.name == "Reserved":
+                continue
+            tol = abs(sig.scale) * 0.5
+            self.checks.append((sig.name, sig.name.lower(), sig.is_float,
+                                None if sig.minimum is None else sig.minimum - tol,
+                                None if sig.maximum is None else sig.maximum + tol,
+                                sig.minimum, sig.maximum))
+        self.e2e = dbmsg.name in _E2E_NAMES
+        self.crc_byte = _CRC_BYTE.get(dbmsg.name)
+
+    def decode(self, data: bytes) -> dict:
+        """Payload (exactly ``length`` bytes) -> {DBC signal name: scaled value}."""
+        raw = int.from_bytes(data, "little")
+        out = {}
+        for name, start, length, mask, signed, flt, conv, _, _ in self.signals:
+            v = (raw >> start) & mask
+            if flt:
+                v = flt.unpack(v.to_bytes(length >> 3, "little"))[0]
+            elif signed and v >> (length - 1):
+                v -= 1 << length
+            out[name] = conv.raw_to_scaled(v, False)
+        return out
+
+    def encode(self, values: dict) -> bytes:
+        """{DBC signal name: scaled value} -> payload; EncodeError / KeyError / TypeError as
+        cantools' strict ``encode`` (mapped to ProtocolError by the caller)."""
+        if values.keys() != self.names:
+            raise EncodeError(f"{self.name} needs exactly the signals {sorted(self.names)}, "
+                              f"got {sorted(values)}")
+        raw = 0
+        for name, start, length, mask, signed, flt, conv, lo, hi in self.signals:
+            value = values[name]
+            if not isinstance(value, (int, float)):
+                raise TypeError(f"{name}: {type(value).__name__} is not a number")
+            if (lo is not None and value < lo) or (hi is not None and value > hi):
+                raise EncodeError(f"{self.name}.{name} = {value!r} outside its DBC range")
+            r = conv.numeric_scaled_to_raw(value)
+            if flt:
+                r = int.from_bytes(flt.pack(r), "little")
+            elif not (-(1 << (length - 1)) <= r < (1 << (length - 1)) if signed else 0 <= r <= mask):
+                raise EncodeError(f"{self.name}.{name} = {value!r} does not fit {length} bits")
+            raw |= (r & mask) << start
+        return raw.to_bytes(self.length, "little")
+
+
+LAYOUTS = {m.name: Layout(m) for m in DB.messages}
+_ODRIVE_LAYOUT = {cmd: LAYOUTS[m.name] for cmd, m in _ODRIVE.items()}
+_OURS_LAYOUT = {node: LAYOUTS[m.name] for node, m in _OURS.items()}
+
+
+def reference_encode(name: str, values: dict) -> bytes:
+    """cantools' own strict encoder (what :class:`Layout` must equal; tests)."""
+    return DB.get_message_by_name(name).encode(values, scaling=True, padding=False, strict=True)
+
+
+def reference_decode(name: str, data: bytes) -> dict:
+    """cantools' own decoder (what :class:`Layout` must equal; tests)."""
+    return DB.get_message_by_name(name).decode(bytes(data), decode_choices=False, scaling=True)
+
+
 def axis_nodes(robot_id: int) -> tuple[int, int]:
     """(left, right) ODrive node ids of robot ``robot_id`` (1..27): (2r, 2r + 1)."""
     _check_robot(robot_id)
@@ -255,7 +352,7 @@ def _finite(name: str, value) -> float:
 
 def _encode(msg, data: dict) -> bytes:
     try:
-        return msg.encode(data, scaling=True, padding=False, strict=True)
+        return LAYOUTS[msg.name].encode(data)
     except (EncodeError, KeyError, TypeError, ValueError, OverflowError) as e:
         raise ProtocolError(f"cannot encode {msg.name}: {e}", "out_of_range") from None
 
@@ -346,66 +443,77 @@ def robot_status(robot_id: int, mode: int, counter: int, *, done: bool = False,
 # --- decoding -------------------------------------------------------------------------------
 
 def _lookup(msg: can.Message):
-    if msg.is_extended_id or msg.arbitration_id > 0x7FF:
-        raise ProtocolError(f"extended id 0x{msg.arbitration_id:X} is not ours", "unknown_id")
+    """-> (Layout, axis node id or robot id); ProtocolError for ids that are not ours."""
+    arb = msg.arbitration_id
+    if msg.is_extended_id or arb > 0x7FF:
+        raise ProtocolError(f"extended id 0x{arb:X} is not ours", "unknown_id")
     if msg.is_remote_frame:
-        raise ProtocolError(f"remote frame 0x{msg.arbitration_id:03X} not supported", "remote_frame")
-    node, cmd = msg.arbitration_id >> 5, msg.arbitration_id & 0x1F
+        raise ProtocolError(f"remote frame 0x{arb:03X} not supported", "remote_frame")
+    node, cmd = arb >> 5, arb & 0x1F
     if node <= MAX_AXIS_NODE:
-        dbmsg = _ODRIVE.get(cmd)
-        if dbmsg is None:
-            raise ProtocolError(f"ODrive cmd 0x{cmd:02X} (id 0x{msg.arbitration_id:03X}) not supported",
-                                "unknown_id")
-        return dbmsg, node
-    dbmsg = _OURS.get(node)
-    if dbmsg is None or not 1 <= cmd <= MAX_ROBOT_ID:
-        raise ProtocolError(f"unknown CAN id 0x{msg.arbitration_id:03X}", "unknown_id")
-    return dbmsg, cmd
+        lay = _ODRIVE_LAYOUT.get(cmd)
+        if lay is None:
+            raise ProtocolError(f"ODrive cmd 0x{cmd:02X} (id 0x{arb:03X}) not supported", "unknown_id")
+        return lay, node
+    lay = _OURS_LAYOUT.get(node)
+    if lay is None or not 1 <= cmd <= MAX_ROBOT_ID:
+        raise ProtocolError(f"unknown CAN id 0x{arb:03X}", "unknown_id")
+    return lay, cmd
 
 
-def _check_range(dbmsg, values: dict) -> dict:
+def _check_range(lay: Layout, values: dict) -> dict:
+    """Decoded values within the DBC ranges (cantools does not check on decode) -> the
+    signals with lower-case names; ProtocolError(out_of_range) otherwise."""
     out = {}
-    for sig in dbmsg.signals:
-        v = values[sig.name]
-        if sig.name == "Reserved":
-            continue
-        if sig.is_float:
+    for name, lname, flt, lo, hi, lo_s, hi_s in lay.checks:
+        v = values[name]
+        if flt:
             if not math.isfinite(v):
-                raise ProtocolError(f"{dbmsg.name}.{sig.name} = {v!r} is not finite", "out_of_range")
-        else:
-            tol = abs(sig.scale) * 0.5
-            if (sig.minimum is not None and v < sig.minimum - tol) or \
-                    (sig.maximum is not None and v > sig.maximum + tol):
-                raise ProtocolError(f"{dbmsg.name}.{sig.name} = {v!r} outside "
-                                    f"[{sig.minimum}, {sig.maximum}]", "out_of_range")
-        out[sig.name.lower()] = v
+                raise ProtocolError(f"{lay.name}.{name} = {v!r} is not finite", "out_of_range")
+        elif (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise ProtocolError(f"{lay.name}.{name} = {v!r} outside [{lo_s}, {hi_s}]", "out_of_range")
+        out[lname] = v
     return out
+
+
+def _payload(msg: can.Message, lay: Layout) -> bytes:
+    data = msg.data
+    data = data if type(data) is bytes else bytes(data)
+    if msg.dlc != lay.length or len(data) != lay.length:
+        raise ProtocolError(f"{lay.name} (id 0x{msg.arbitration_id:03X}) needs DLC {lay.length}, "
+                            f"got DLC {msg.dlc} with {len(data)} data bytes", "wrong_dlc")
+    return data
+
+
+def _decode(msg: can.Message, lay: Layout, data: bytes) -> dict:
+    try:
+        values = lay.decode(data)
+    except Exception as e:  # a malformed payload must come out as the protocol's error
+        raise ProtocolError(f"cannot decode {lay.name}: {e}", "invalid") from None
+    return _check_range(lay, values)
+
+
+def _crc_matches(arb: int, lay: Layout, data: bytes) -> bool:
+    i = lay.crc_byte
+    return data[i] == crc8_p01(arb, data[:i] + data[i + 1:])
 
 
 def decode(msg: can.Message, verify_crc: bool = True) -> tuple[str, int, dict]:
     """Decode one frame -> (message name, axis node id or robot id, signals); ProtocolError."""
-    dbmsg, ident = _lookup(msg)
-    data = bytes(msg.data)
-    if msg.dlc != dbmsg.length or len(data) != dbmsg.length:
-        raise ProtocolError(f"{dbmsg.name} (id 0x{msg.arbitration_id:03X}) needs DLC {dbmsg.length}, "
-                            f"got DLC {msg.dlc} with {len(data)} data bytes", "wrong_dlc")
-    if dbmsg.name in _E2E_NAMES and verify_crc and not crc_ok(msg):
-        raise ProtocolError(f"{dbmsg.name} (id 0x{msg.arbitration_id:03X}) CRC mismatch", "wrong_crc")
-    try:
-        values = dbmsg.decode(data, decode_choices=False, scaling=True)
-    except Exception as e:  # cantools raises assorted errors on malformed payloads
-        raise ProtocolError(f"cannot decode {dbmsg.name}: {e}", "invalid") from None
-    return dbmsg.name, ident, _check_range(dbmsg, values)
+    lay, ident = _lookup(msg)
+    data = _payload(msg, lay)
+    if lay.e2e and verify_crc and not _crc_matches(msg.arbitration_id, lay, data):
+        raise ProtocolError(f"{lay.name} (id 0x{msg.arbitration_id:03X}) CRC mismatch", "wrong_crc")
+    return lay.name, ident, _decode(msg, lay, data)
 
 
 def crc_ok(msg: can.Message) -> bool:
     """True if an E2E frame's CRC byte matches data id + the other payload bytes."""
-    dbmsg, _ = _lookup(msg)
-    i = _CRC_BYTE[dbmsg.name]
+    lay, _ = _lookup(msg)
     data = bytes(msg.data)
-    if len(data) != dbmsg.length:
+    if not lay.e2e or len(data) != lay.length:
         return False
-    return data[i] == crc8_p01(msg.arbitration_id, data[:i] + data[i + 1:])
+    return _crc_matches(msg.arbitration_id, lay, data)
 
 
 def decode_e2e(msg: can.Message, receiver: E2EReceiver, now: float):
@@ -413,13 +521,12 @@ def decode_e2e(msg: can.Message, receiver: E2EReceiver, now: float):
 
     Returns (status, name, robot_id, signals); signals is None unless status is OK.  Raises
     ProtocolError for frames that are not E2E frames or are malformed (id, DLC, range)."""
-    dbmsg, robot = _lookup(msg)
-    if dbmsg.name not in _E2E_NAMES:
-        raise ProtocolError(f"{dbmsg.name} is not an E2E-protected frame", "unknown_id")
-    if not crc_ok(msg):
-        if msg.dlc != dbmsg.length or len(msg.data) != dbmsg.length:
-            decode(msg, verify_crc=False)         # raises wrong_dlc
-        return receiver.receive(0, False, now), dbmsg.name, robot, None
-    name, robot, sig = decode(msg, verify_crc=False)
+    lay, robot = _lookup(msg)
+    if not lay.e2e:
+        raise ProtocolError(f"{lay.name} is not an E2E-protected frame", "unknown_id")
+    data = _payload(msg, lay)                         # raises wrong_dlc
+    if not _crc_matches(msg.arbitration_id, lay, data):
+        return receiver.receive(0, False, now), lay.name, robot, None
+    sig = _decode(msg, lay, data)
     status = receiver.receive(int(sig["counter"]), True, now)
-    return status, name, robot, (sig if status is E2EStatus.OK else None)
+    return status, lay.name, robot, (sig if status is E2EStatus.OK else None)

@@ -279,3 +279,79 @@ def test_wrong_crc_detected_on_any_single_bit_flip():
     with pytest.raises(ProtocolError) as e:
         c.decode(can.Message(arbitration_id=c.POSE_BASE_ID | 5, data=msg.data, is_extended_id=False))
     assert e.value.kind == "wrong_crc"
+
+
+# --- the compiled codec (can_codec.Layout) equals cantools' own, byte for byte ----------------
+NAMES = sorted(c.LAYOUTS)
+_num = st.one_of(st.integers(-2**40, 2**40), st.floats(allow_nan=False, allow_infinity=False),
+                 st.floats(width=32, allow_nan=False, allow_infinity=False))
+
+
+def _values(draw, name, wild):
+    """Signal values for message ``name``: within the DBC range, or anything numeric."""
+    out = {}
+    for sig in c.DB.get_message_by_name(name).signals:
+        if wild and draw(st.booleans()):
+            out[sig.name] = draw(_num)
+        elif sig.is_float:
+            out[sig.name] = draw(st.floats(width=32, allow_nan=False, allow_infinity=False))
+        else:
+            lo = sig.minimum if sig.minimum is not None else (-(2 ** (sig.length - 1)) if sig.is_signed else 0)
+            hi = sig.maximum if sig.maximum is not None else (2 ** (sig.length - 1) - 1 if sig.is_signed else 2 ** sig.length - 1)
+            raw = draw(st.integers(round((lo - sig.offset) / sig.scale), round((hi - sig.offset) / sig.scale)))
+            out[sig.name] = raw * sig.scale + sig.offset if sig.scale != 1 else raw
+    return out
+
+
+@st.composite
+def signal_values(draw, wild=False):
+    name = draw(st.sampled_from(NAMES))
+    return name, _values(draw, name, wild)
+
+
+def _outcome(f, *a):
+    try:
+        return f(*a)
+    except Exception as e:                # cantools: EncodeError, bitstruct/struct errors, ...
+        return type(e).__mro__[-2]        # "raised" (any exception; the caller maps it)
+
+
+@SETTINGS
+@given(signal_values())
+def test_layout_encodes_like_cantools_within_range(nv):
+    name, values = nv
+    assert c.LAYOUTS[name].encode(values) == c.reference_encode(name, values)
+
+
+@settings(max_examples=600, deadline=None, derandomize=True)
+@given(signal_values(wild=True))
+def test_layout_accepts_and_rejects_what_cantools_does(nv):
+    name, values = nv
+    ours = _outcome(c.LAYOUTS[name].encode, values)
+    theirs = _outcome(c.reference_encode, name, values)
+    if isinstance(theirs, bytes) and not isinstance(ours, bytes):
+        # the one difference: a float beyond float32's range, which cantools rounds to inf
+        assert any(v != v or math.isinf(v) for v in c.reference_decode(name, theirs).values()), \
+            (name, values, ours)
+    elif isinstance(theirs, bytes):
+        assert ours == theirs
+    else:
+        assert not isinstance(ours, bytes), (name, values, ours)
+
+
+@settings(max_examples=600, deadline=None, derandomize=True)
+@given(st.sampled_from(NAMES), st.data())
+def test_layout_decodes_like_cantools(name, data):
+    lay = c.LAYOUTS[name]
+    payload = data.draw(st.binary(min_size=lay.length, max_size=lay.length))
+    ours, theirs = lay.decode(payload), c.reference_decode(name, payload)
+    assert ours.keys() == theirs.keys()
+    for k in ours:                              # NaN payloads: compare the bit patterns
+        a, b = ours[k], theirs[k]
+        assert (a == b and type(a) is type(b)) or (a != a and b != b), (k, a, b)
+
+
+def test_layout_rejects_missing_and_unknown_signals():
+    for bad in ({}, {"Input_Torque": 1.0, "Extra": 0}):
+        with pytest.raises(ProtocolError):
+            c._encode(c.DB.get_message_by_name("Set_Input_Torque"), bad)
