@@ -72,7 +72,10 @@ def test_launch_matches_simulate(procs, tmp_path, scenario):
     assert _check_close(m, simm, scn) == [], p.output()
     ext = m["launch"]
     assert ext["leader_pose_age_ms"]["p50"] > 0 and ext["leader_pose_age_ms"]["p99"] > 0
-    print(f"\n{scenario} at {SPEED}x: overruns {ext['overruns_total']}, leader-pose age "
+    worst = max((m["robots"][str(r.id)][k] / simm["robots"][str(r.id)][k], r.id, k) for r in scn.robots
+                for k in (("rmse_x", "rmse_y") if r.role == "leader" else ("formation_error_rms",)))
+    print(f"\n{scenario} at {SPEED}x: worst launch/simulate {worst[0]:.3f} (robot {worst[1]} {worst[2]}), "
+          f"overruns {ext['overruns_total']}, leader-pose age "
           f"p50 {ext['leader_pose_age_ms']['p50']:.2f} ms p99 {ext['leader_pose_age_ms']['p99']:.2f} ms")
     if STRICT:
         assert ext["overruns_total"] == 0
