@@ -355,6 +355,8 @@ class Progress:
         self.t = 0.0
         self.modes: dict[int, str] = {r.id: "starting" for r in scn.robots}
         self.lock = threading.Lock()
+        from agents.faults import Rejects
+        self.rejects = Rejects("formation launch", stream)   # bad status/truth samples
 
     def line(self, wall: float) -> str:
         d = self.scn.duration
@@ -563,6 +565,9 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
         if pa:
             lines.append(f"leader-pose age seen by followers: p50 {pa['p50']:.3f} ms, "
                          f"p99 {pa['p99']:.3f} ms (wall, publish to use)")
+        rej = progress.rejects.snapshot()
+        if rej:
+            lines.append("rejected samples: " + ", ".join(f"{k} {v}" for k, v in sorted(rej.items())))
         print("\n".join(lines))
     if interrupted.is_set():
         print("formation launch: interrupted", file=sys.stderr)
@@ -592,7 +597,8 @@ def _on_status(sample, progress: Progress) -> None:
     from protocol.messages import Status
     try:
         st = Status.decode(sample.payload)
-    except ProtocolError:
+    except ProtocolError as e:
+        progress.rejects.reject("status", e.kind, str(e))
         return
     with progress.lock:
         progress.modes[st.robot_id] = st.mode
@@ -603,7 +609,8 @@ def _on_truth(sample, progress: Progress) -> None:
     from protocol.messages import Truth
     try:
         tr = Truth.decode(sample.payload)
-    except ProtocolError:
+    except ProtocolError as e:
+        progress.rejects.reject("truth", e.kind, str(e))
         return
     with progress.lock:
         progress.t = max(progress.t, tr.t)

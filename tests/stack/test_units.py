@@ -98,3 +98,24 @@ def test_interp_fills_skipped_ticks():
     assert _interp(a, 9.0).tolist() == [9.0, 1.0, 2.0, 3.0, 3.0]
     th = np.array([3.1, np.nan, -3.1])
     assert abs(abs(_interp(th, angle=True)[1]) - np.pi) < 0.05
+
+
+def test_launcher_counts_bad_status_and_truth_samples_and_logs_once():
+    import io
+    from types import SimpleNamespace
+
+    from formation.launch import Progress, _on_status, _on_truth
+    from formation.scenario import load
+    from protocol.messages import LoopStats, Status
+    from stack_helpers import ROOT
+    err = io.StringIO()
+    p = Progress(load(ROOT / "scenarios/paper-static.toml"), stream=err)
+    for _ in range(3):
+        _on_status(SimpleNamespace(payload=b"\x93garbage"), p)
+    _on_truth(SimpleNamespace(payload=b""), p)
+    _on_status(SimpleNamespace(payload=Status(2, 1, 1.0, "run", "", LoopStats(), {}).encode()), p)
+    rej = p.rejects.snapshot()
+    assert sum(v for k, v in rej.items() if k.startswith("rej_status_")) == 3
+    assert sum(v for k, v in rej.items() if k.startswith("rej_truth_")) == 1
+    assert p.modes[2] == "run"                       # good samples still count
+    assert err.getvalue().count("rejected status input") == 1
