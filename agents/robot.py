@@ -469,6 +469,10 @@ class Robot:
         self.mode = "run"
         status_every = max(1, int(round(self.rate * clock.speed)))      # ~1 wall second
         can_status_every = max(1, int(round(self.rate / 10)))
+        # each robot on its own tick of the second (and of the CAN status period): the
+        # status publications of all processes must not land on one tick of two CPUs
+        status_slot = (self.rid * 37) % status_every
+        can_status_slot = self.rid % can_status_every
         last_mode = self.mode
         T = self.T
         leader_id = self.leader_id
@@ -594,9 +598,10 @@ class Robot:
                 rec["v_est"][k], rec["w_est"][k] = own.v, own.w
             if leader_id is not None and lp is not None and self.mode in ("run", "done"):
                 self.leader_e2e.append(clock.to_wall(self.torque_sent - lp.stamp))
-            if k % can_status_every == 0:
+            if k % can_status_every == can_status_slot:
                 self.send_can_status(self.mode == "done")
-            if k % status_every == 0 or self.mode != last_mode or self.reason != last_reason:
+            if k % status_every == status_slot or k == 0 or self.mode != last_mode \
+                    or self.reason != last_reason:
                 self.publish_status(now)
                 last_mode, last_reason = self.mode, self.reason
 
