@@ -198,11 +198,7 @@ class Robot:
 
     # --- CAN ------------------------------------------------------------------------------
     def send(self, msg) -> None:
-        try:
-            self.bus.send(msg)
-            self.counters["can_tx"] += 1
-        except Exception:            # a full/closed bus must not kill the loop
-            self.counters["can_errors"] += 1
+        self.send_many((msg,))
 
     def drain_can(self, now: float) -> None:
         bus = self.bus

@@ -116,11 +116,7 @@ class PlantProcess:
 
     # --- CAN -----------------------------------------------------------------------------
     def send(self, bus, msg) -> None:
-        try:
-            bus.send(msg)
-            self.counters["can_tx"] += 1
-        except Exception:
-            self.counters["can_errors"] += 1
+        self.send_many(bus, (msg,))
 
     def send_many(self, bus, msgs) -> None:
         try:

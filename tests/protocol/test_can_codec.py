@@ -309,11 +309,14 @@ def signal_values(draw, wild=False):
     return name, _values(draw, name, wild)
 
 
+RAISED = "raised"
+
+
 def _outcome(f, *a):
     try:
         return f(*a)
-    except Exception as e:                # cantools: EncodeError, bitstruct/struct errors, ...
-        return type(e).__mro__[-2]        # "raised" (any exception; the caller maps it)
+    except Exception:                     # cantools: EncodeError, bitstruct/struct errors, ...
+        return RAISED                     # (any exception: can_codec maps it to ProtocolError)
 
 
 @SETTINGS
