@@ -137,6 +137,11 @@ class Robot:
         self.enc_t: float | None = None   # tick time of the newest encoder sample used
         self.can_rx_t: float | None = None    # clock time of the newest frame of our axes/fix
         self.pose_bad: str | None = None      # last non-OK E2E status of the fix (since OK)
+        # the fix's timeout counts our own executed ticks too (as AUTOSAR's E2E check counts
+        # its cycles): after a stall of this process (or of the whole machine) the first
+        # tick must not call the feedback silent before the plant's frames had a tick to come
+        self.fix_seen = False
+        self.ticks_without_fix = 0
         if isinstance(bus, FaultBus):
             bus.time_fn = lambda: None if self.t0 is None else self.clock.now() - self.t0
         self.leader_watch = (AliveWatcher(session, keys.alive_robot_key(team, self.leader_id))
@@ -218,6 +223,7 @@ class Robot:
                         fix = (sig["x"], sig["y"], sig["theta"])
                         counter = int(sig["counter"])
                         self.pose_bad = None
+                        self.fix_seen = True
                     else:
                         self.counters["pose_not_ok"] += 1
                         self.rejects.reject("fix", status.value, f"localisation fix {status.value}")
@@ -487,6 +493,8 @@ class Robot:
             nonlocal last_mode, last_reason
             now = clock.now()
             self.drain_can(now)
+            self.ticks_without_fix = 0 if self.fix_seen else self.ticks_without_fix + 1
+            self.fix_seen = False
             t = k * T
             own = self.estimate(t, tick_base + k)
             if self.enc_t == t:
@@ -514,7 +522,8 @@ class Robot:
                                                      cc.INPUT_MODE_PASSTHROUGH))
                     self.send(cc.set_axis_state(node, cc.AXIS_STATE_CLOSED_LOOP_CONTROL))
                     self.hb[node] = (0, cc.AXIS_STATE_CLOSED_LOOP_CONTROL, now)
-            if self.pose_rx.check(now) is E2EStatus.TIMEOUT:
+            if self.ticks_without_fix >= POSE_TIMEOUT_TICKS and \
+                    self.pose_rx.check(now) is E2EStatus.TIMEOUT:
                 hold = self.hold_reason(now)
             leader = None
             leader_why = ""
