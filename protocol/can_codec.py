@@ -26,8 +26,8 @@ cmd   message                DLC    signals (byte offset)                       
 
 The layouts are cantools' reading of the DBC; the bytes are packed by :class:`Layout`, compiled
 from it at import (integer shifts and ``struct`` for the DBC's little-endian signals, cantools'
-own scaling and strict range rules), about six times cheaper per frame than cantools'
-generic codec on the control loop's hot path.  ``reference_encode`` / ``reference_decode``
+own scaling and strict range rules), 1.5-2x cheaper per frame than cantools' generic codec
+(``python -m benchmarks``: Set_Input_Torque encode+decode 9.0 against 13.5 us).  ``reference_encode`` / ``reference_decode``
 are cantools' codec itself; the tests hold the two byte for byte equal (random values in
 and out of range, random payloads), and the firmware-parity test holds the C codec that
 cantools generates equal to them.
@@ -485,7 +485,7 @@ def _payload(msg: can.Message, lay: Layout) -> bytes:
     return data
 
 
-def _decode(msg: can.Message, lay: Layout, data: bytes) -> dict:
+def _decode(lay: Layout, data: bytes) -> dict:
     try:
         values = lay.decode(data)
     except Exception as e:  # a malformed payload must come out as the protocol's error
@@ -504,7 +504,7 @@ def decode(msg: can.Message, verify_crc: bool = True) -> tuple[str, int, dict]:
     data = _payload(msg, lay)
     if lay.e2e and verify_crc and not _crc_matches(msg.arbitration_id, lay, data):
         raise ProtocolError(f"{lay.name} (id 0x{msg.arbitration_id:03X}) CRC mismatch", "wrong_crc")
-    return lay.name, ident, _decode(msg, lay, data)
+    return lay.name, ident, _decode(lay, data)
 
 
 def crc_ok(msg: can.Message) -> bool:
@@ -527,6 +527,6 @@ def decode_e2e(msg: can.Message, receiver: E2EReceiver, now: float):
     data = _payload(msg, lay)                         # raises wrong_dlc
     if not _crc_matches(msg.arbitration_id, lay, data):
         return receiver.receive(0, False, now), lay.name, robot, None
-    sig = _decode(msg, lay, data)
+    sig = _decode(lay, data)
     status = receiver.receive(int(sig["counter"]), True, now)
     return status, lay.name, robot, (sig if status is E2EStatus.OK else None)
