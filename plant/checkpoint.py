@@ -5,7 +5,13 @@ starting it again models the axis controllers and the localisation source reboot
 robots themselves do not jump back to their start poses.  So the plant writes its world
 to ``<out>/plant-checkpoint.json`` at the truth rate (10 Hz, atomic replace, no fsync):
 start time t0 and its tick index, physics step count, the true states of all robots and
-the world/truth sequence numbers.  A plant started with ``--resume`` reads it and goes on
+the world/truth sequence numbers.  The file is written by a background thread, never by
+the control loop: an ``os.replace`` over an existing file on ext4 forces the new data
+out to disk first (auto_da_alloc), and under other disk traffic that took up to 3.6 s
+here, long enough for every robot to call its feedback silent.  The loop only hands the
+newest document to the writer (latest wins; one that was superseded before it was
+written is counted as ``checkpoint_superseded``), so the checkpoint may be one disk
+stall old.  A plant started with ``--resume`` reads it and goes on
 from there: the physics first integrates from the checkpoint to "now" with the torques of
 freshly booted axes (IDLE: zero), i.e. the robots coasted while their controllers were
 down.  The axes come up as ODrives do after a reboot: IDLE, no error, encoder counts at 0,
@@ -15,6 +21,7 @@ their odometry.
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -29,20 +36,80 @@ def path_of(out: Path | None) -> Path | None:
     return None if out is None else Path(out) / NAME
 
 
+class Writer:
+    """Writes the newest checkpoint document to ``path`` off the control thread."""
+
+    def __init__(self, path: Path, write=None):
+        self.path = path
+        self._write = write or atomic_write_bytes
+        self._cond = threading.Condition()
+        self._pending: bytes | None = None
+        self._closing = False
+        self._busy = False
+        self.written = 0
+        self.superseded = 0
+        self.errors = 0
+        self._thread = threading.Thread(target=self._run, name="checkpoint", daemon=True)
+        self._thread.start()
+
+    def submit(self, data: bytes) -> None:
+        """Never blocks on the disk: replaces a document not yet written."""
+        with self._cond:
+            if self._pending is not None:
+                self.superseded += 1
+            self._pending = data
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._pending is None and not self._closing:
+                    self._cond.wait()
+                if self._pending is None:
+                    return
+                data, self._pending = self._pending, None
+                self._busy = True
+            try:
+                self._write(self.path, data)
+                ok = True
+            except OSError:
+                ok = False
+            with self._cond:
+                self._busy = False
+                if ok:
+                    self.written += 1
+                else:
+                    self.errors += 1
+                self._cond.notify_all()
+
+    def flush(self, timeout: float | None = None) -> bool:
+        """Wait until the newest document is on disk (False on timeout)."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._pending is None and not self._busy, timeout)
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Write what is pending, then end the thread (bounded: a dead disk must not hang
+        the plant's exit)."""
+        with self._cond:
+            self._closing = True
+            self._cond.notify_all()
+        self._thread.join(timeout)
+
+    def counters(self) -> dict:
+        return {"checkpoint_writes": self.written, "checkpoint_superseded": self.superseded,
+                "checkpoint_errors": self.errors}
+
+
 def save(proc) -> None:
-    """Write the plant's world (called at the truth rate once t0 is set)."""
-    p = path_of(proc.out)
-    if p is None or proc.t0 is None:
+    """Hand the plant's world to its writer (called at the truth rate once t0 is set)."""
+    if proc.checkpoint_writer is None or proc.t0 is None:
         return
     doc = {"v": VERSION, "scenario": proc.scn.name, "ids": proc.ids, "t0": proc.t0,
            "tick_base": proc.tick_base, "j_phys": proc.j_phys,
            "started": proc.t_phys is not None,
            "state": proc.plant.state.tolist(), "world_seq": proc.world_seq,
            "truth_seq": proc.truth_seq}
-    try:
-        atomic_write_bytes(p, json.dumps(doc).encode())
-    except OSError:
-        proc.counters["checkpoint_errors"] = proc.counters.get("checkpoint_errors", 0) + 1
+    proc.checkpoint_writer.submit(json.dumps(doc).encode())
 
 
 def restore(proc) -> bool:

@@ -113,6 +113,8 @@ class PlantProcess:
         self.rec_tau = np.full((n, self.n, 2), np.nan)
         self.rec_k = -1
         self.sensor_lat: list[float] = []
+        cp = checkpoint.path_of(self.out)
+        self.checkpoint_writer = None if cp is None else checkpoint.Writer(cp)
 
     # --- CAN -----------------------------------------------------------------------------
     def send(self, bus, msg) -> None:
@@ -333,7 +335,9 @@ class PlantProcess:
                 "physics_rate_hz": 1.0 / self.h, "t0": self.t0,
                 "ticks_recorded": int(self.rec_k + 1),
                 "sensor_latency_ms": runtime.percentiles(lat),
-                "counters": dict(self.counters), "rejects": self.rejects.snapshot(),
+                "counters": {**self.counters, **(self.checkpoint_writer.counters()
+                                                 if self.checkpoint_writer else {})},
+                "rejects": self.rejects.snapshot(),
                 "watchdog_trips_per_axis": {str(n): a.watchdog_trips for n, a in self.axes.items()}}
 
     def write_files(self) -> None:
@@ -347,6 +351,8 @@ class PlantProcess:
 
     def shutdown(self) -> None:
         try:
+            if self.checkpoint_writer is not None:
+                self.checkpoint_writer.close()
             self.write_files()
         finally:
             for ent in (self.token, self.alive):
