@@ -118,8 +118,11 @@ probability = 0.5
     sf = safety(s.scn, state)
     c = {rid: {k: v for k, v in last[rid].counters.items()
                if k.startswith(("can_fault", "rej_", "hold", "old_bursts", "stale"))} for rid in (1, 2, 3)}
+    pt = s.timing("plant")                      # a late plant stalls every robot at once
+    plant_late = {"sensor_latency_ms": pt["sensor_latency_ms"],
+                  **{k: v for k, v in pt["counters"].items() if k in ("sensor_late", "checkpoint_superseded")}}
     print(f"\ndrop 0.3 rx + duplicate 0.5 tx on robot 2, delay 20 ms rx on robot 3, duplicate 0.5 rx "
-          f"on robot 1: formation error rms in the window {rms}; {c}; {sf}")
+          f"on robot 1: formation error rms in the window {rms}; {c}; {sf}; plant {plant_late}")
     for rid in (1, 2, 3):
         assert [(st.stamp - s.t0, st.reason) for st in _statuses(s, rid)
                 if st.mode == "hold" and st.stamp - s.t0 <= w1 + 1.0] == []   # (not at the stop)
