@@ -331,7 +331,11 @@ class Robot:
         return State(x, y, th, f.v, f.w)
 
     def publish_pose(self, now: float, own: State) -> None:
-        self.seq += 1
+        # seq: the clock-grid tick index of the put (at least +1), so it stays monotone
+        # across a restart of this process: a follower's leader estimate drops a seq not
+        # newer than the newest, and a restarted leader counting from 1 again was ignored
+        # until it passed its old self (4.7 s in the leader-restart test)
+        self.seq = max(self.seq + 1, math.floor(now / self.T))
         if self.loop is not None:
             self.pose_puts.append((self.seq, self.clock.now()))
         try:

@@ -240,3 +240,47 @@ def test_plant_killed_and_restarted_is_rearmed_by_the_robots(stack):
     assert np.all(jump <= coast)
     assert all(r is not None and r - t_ready <= 10.0 for r in rejoin.values()), rejoin
     assert sf_truth["collisions"] == 0 and sf["collisions"] == 0
+
+
+def test_leader_killed_and_restarted_plans_on_and_the_followers_rejoin(stack):
+    """The leader's process dies and a new one starts 2 s later: the followers hold on the
+    lost token, the new leader starts its planner from where it stands (it does not drive
+    back to its start pose), and the followers take their slots again."""
+    s = stack()
+    s.start(run_until=FAULT_T)
+    killed = s.signal(1, signal.SIGKILL)
+    assert s.alive.wait(s.alive_key(1), False, timeout=2)
+    for rid in (2, 3):
+        s.wait_status(rid, lambda st: st.reason == "leader lost (liveliness)", 5, killed)
+    t_kill = s.scn_time(killed)
+    s.wait_time(t_kill + 2.0, timeout=2.0 / SPEED + 10)
+    s.start_robot(1)
+    ready = time.monotonic()
+    t_ready = s.scn_time(ready)
+    st1 = s.wait_status(1, lambda st: st.mode == "run", 20, ready)[1]
+    back = {rid: s.wait_status(rid, lambda st: st.mode == "run" and st.reason == "", 20, ready)[0] - ready
+            for rid in (2, 3)}
+    s.wait_time(t_ready + 12.0, timeout=12.0 / SPEED + 10)
+    rcs = s.stop()
+    assert set(rcs.values()) == {0}, rcs
+    t, state, tau, ids = s.plant_record()
+    i1 = ids.index(1)
+    goal = np.asarray(s.scn.robots[i1].goal, dtype=float)
+    k_kill, k_ready, k_end = (int(np.searchsorted(t, x)) for x in (t_kill, t_ready, t_ready + 12.0))
+    d_goal = np.hypot(*(state[:, i1, :2] - goal).T)
+    start = np.asarray(s.scn.robots[i1].start[:2], dtype=float)
+    d_start = np.hypot(*(state[:, i1, :2] - start).T)
+    fe = formation_error(s.scn, state, ids)
+    rejoin = {rid: first_time(t, fe[rid] < 0.1, t_ready) for rid in (2, 3)}
+    sf = safety(s.scn, state)
+    print(f"\nleader SIGKILL + restart {t_ready - t_kill:.2f} s later: joined mid-run "
+          f"{st1.counters.get('joined_midrun')}; followers running {back[2]:.2f}/{back[3]:.2f} s wall after "
+          f"its READY, in slot (< 0.1 m) {_s(rejoin[2], t_ready)}/{_s(rejoin[3], t_ready)} s after; leader "
+          f"to goal {d_goal[k_kill]:.2f} m at the kill, {d_goal[k_ready]:.2f} at READY, "
+          f"{d_goal[min(k_end, len(t) - 1)]:.2f} 12 s later; {sf}")
+    assert st1.counters.get("joined_midrun") == 1
+    assert d_start[k_ready:].min() >= d_start[k_kill] - 0.3      # no drive back to the start
+    assert d_goal[min(k_end, len(t) - 1)] <= d_goal[k_ready] - 3.0   # it plans on to the goal
+    assert all(b <= 3.0 for b in back.values()), back
+    assert all(r is not None and r - t_ready <= 8.0 for r in rejoin.values()), rejoin
+    assert sf["collisions"] == 0
