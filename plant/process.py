@@ -112,7 +112,8 @@ class PlantProcess:
         self.rec_state = np.full((n, self.n, 5), np.nan)
         self.rec_tau = np.full((n, self.n, 2), np.nan)
         self.rec_k = -1
-        self.sensor_lat: list[float] = []
+        self.sensor_lat: list[float] = []           # wall s each sensor burst was late
+        self.sensor_clock: list[float] = []         # clock time of its tick
         cp = checkpoint.path_of(self.out)
         self.checkpoint_writer = None if cp is None else checkpoint.Writer(cp)
 
@@ -299,6 +300,7 @@ class PlantProcess:
             if now >= next_tick:
                 self.integrate_to_tick(tick)          # the state exactly at the tick
                 self.sensor_lat.append(clock.to_wall(now - next_tick))
+                self.sensor_clock.append(next_tick)
                 self.send_sensors(tick)
                 missed = int((now - next_tick) // T)
                 if missed:
@@ -346,7 +348,8 @@ class PlantProcess:
         n = self.rec_k + 1
         runtime.atomic_save_npz(self.out / "plant.npz", ids=np.asarray(self.ids),
                                 t=self.rec_t[:n], state=self.rec_state[:n], tau=self.rec_tau[:n],
-                                sensor_latency_ms=np.asarray(self.sensor_lat) * 1e3)
+                                sensor_latency_ms=np.asarray(self.sensor_lat) * 1e3,
+                                sensor_clock=np.asarray(self.sensor_clock))
         runtime.atomic_write_json(self.out / "timing-plant.json", self.timing())
 
     def shutdown(self) -> None:
