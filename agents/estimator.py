@@ -18,6 +18,11 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
+from formation.core.agent import State
+from formation.core.leader_estimate import predict
+
 
 def wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
@@ -93,3 +98,19 @@ def quantised_filter(pose_noise: float, alpha_noisy: float = 0.02) -> PoseFilter
     q_th = m.get_signal_by_name("Theta").scale
     alpha = 1.0 if pose_noise == 0.0 else alpha_noisy
     return PoseFilter(alpha, (0.5 * q_xy, 0.5 * q_th))
+
+
+NEIGHBOUR_HORIZON = 1.0     # clock s: the Zenoh lease; older poses are not predicted further
+
+
+def neighbour_positions(poses, now: float, horizon: float = NEIGHBOUR_HORIZON):
+    """(n, 2) positions of the other robots at clock time ``now`` for the safety filter:
+    each robot's newest pose predicted along its unicycle arc at the pose's (v, w) over
+    its age (at most ``horizon``).  A robot whose process froze or died coasts on at
+    those (v, w) (its axes apply no torque once their watchdog trips), so its last pose,
+    held still, would put it where it no longer is."""
+    out = np.zeros((len(poses), 2))
+    for i, p in enumerate(poses):
+        q = predict(State(p.x, p.y, p.theta, p.v, p.w), min(max(now - p.stamp, 0.0), horizon))
+        out[i] = q.x, q.y
+    return out

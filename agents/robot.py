@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from agents import faults, runtime
-from agents.estimator import quantised_filter
+from agents.estimator import neighbour_positions, quantised_filter
 from agents.loop import FixedRateLoop
 from formation.core.agent import Agent, State
 from formation.core.dynamics import body_velocity
@@ -584,8 +584,7 @@ class Robot:
                              + np.asarray(w_.velocities, float).reshape(-1, 2) * dtw,
                              np.asarray(w_.radii, float), np.asarray(w_.velocities, float).reshape(-1, 2))
                 others = [p for rid, p in self.poses.items() if rid != self.rid]
-                neighbours = (np.array([(p.x, p.y) for p in others], dtype=float)
-                              if others else np.zeros((0, 2)))
+                neighbours = neighbour_positions(others, now)
                 cmd = self.agent.step(t, own, leader, obstacles, neighbours)
                 self.send_torque(cmd.tau_right, cmd.tau_left)
                 self.vel_pred.commanded(cmd.tau_right, cmd.tau_left, t)

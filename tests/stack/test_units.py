@@ -119,3 +119,23 @@ def test_launcher_counts_bad_status_and_truth_samples_and_logs_once():
     assert sum(v for k, v in rej.items() if k.startswith("rej_truth_")) == 1
     assert p.modes[2] == "run"                       # good samples still count
     assert err.getvalue().count("rejected status input") == 1
+
+
+def test_neighbour_positions_follow_the_coasting_arc_up_to_the_horizon():
+    from agents.estimator import neighbour_positions
+    from formation.core.dynamics import Plant
+    from formation.core.params import RobotParams
+    from protocol.messages import Pose
+    # a robot coasting (zero torque, no friction: constant v, w), integrated by the plant
+    plant = Plant(RobotParams(), [(1.0, 2.0, 0.3)])
+    plant.state[0, 3:] = (0.8, 0.5)
+    last = Pose(4, 1, 10.0, *plant.state[0].tolist(), "run")
+    for _ in range(500):                                  # 0.5 s at 1 kHz
+        plant.step(np.zeros((1, 2)), 1e-3)
+    got = neighbour_positions([last], now=10.5)
+    assert np.hypot(*(got[0] - plant.state[0, :2])) < 1e-3          # where it is, not was
+    assert np.hypot(*(np.array([last.x, last.y]) - plant.state[0, :2])) > 0.35
+    far = neighbour_positions([last], now=100.0)                     # dead long ago: held
+    assert np.allclose(far, neighbour_positions([last], now=10.0 + 1.0))
+    assert np.allclose(neighbour_positions([last], now=9.0), [[last.x, last.y]])   # future stamp
+    assert neighbour_positions([], now=1.0).shape == (0, 2)
