@@ -78,7 +78,8 @@ class Agent:
         self.gains = (control["k1"], control["k2"], control["k3"])     # Kanayama, eq. (20)
         self.smc = SlidingModeController(params, control["beta"], control["k_v"],
                                          control["k_w"], control["epsilon"],
-                                         control["switching"], control["anti_windup"])
+                                         control["switching"], control["anti_windup"],
+                                         nominal_dt=1.0 / control["rate_hz"])
         self.last_t: float | None = None
 
     @classmethod

@@ -6,6 +6,16 @@
 
 E^-1 is the nominal one (eq. 48).  Anti-windup by conditional integration: on a tick
 where a wheel torque saturates, the integral of e_c is frozen.
+
+Skipped ticks.  Each torque is held until the next tick, so inside the boundary layer one
+tick corrects e_c by about dt (beta + k / eps): 1.05 of it at 100 Hz with the default
+gains, stable only while below 2.  A robot that misses ticks (an overrun skips deadlines)
+holds each torque for 2T, 3T...: at every 2nd tick the followers of paper-static swung to
+0.87 m/s (max_speed 0.5) and their formation error rms went from 0.016 to 0.08 m, at
+every 4th to 0.155 m.  So for dt > 1.25 ``nominal_dt`` the feedback part
+(beta e_c + k sat) is scaled by nominal_dt / dt, the same correction per tick as at the
+nominal rate: 0.018 m at every 2nd tick, 0.023 m at every 4th
+(``python -m benchmarks.skipped_ticks``).  At the nominal rate nothing changes.
 """
 from __future__ import annotations
 
@@ -28,13 +38,15 @@ def sgn(s: float, eps: float = 0.0) -> float:
 
 class SlidingModeController:
     def __init__(self, params: RobotParams, beta: float, k_v: float, k_w: float,
-                 epsilon: float, switching: str = "sat", anti_windup: bool = True):
+                 epsilon: float, switching: str = "sat", anti_windup: bool = True,
+                 nominal_dt: float | None = None):
         self.Einv = input_matrix_inverse(params).tolist()
         (self._m11, self._m12), (self._m21, self._m22) = self.Einv
         self.tau_max = params.max_wheel_torque
         self.beta, self.k_v, self.k_w, self.eps = beta, k_v, k_w, epsilon
         self.switch = sat if switching == "sat" else sgn
         self.anti_windup = anti_windup
+        self.nominal_dt = nominal_dt
         self.reset()
 
     def reset(self) -> None:
@@ -54,8 +66,14 @@ class SlidingModeController:
         iv, iw = self.int_v + e1 * dt, self.int_w + e2 * dt
         b, eps, switch = self.beta, self.eps, self.switch
         s1, s2 = e1 + b * iv, e2 + b * iw           # (40)
-        a1 = dv_c + b * e1 + self.k_v * switch(s1, eps)
-        a2 = dw_c + b * e2 + self.k_w * switch(s2, eps)
+        T0 = self.nominal_dt
+        if T0 is not None and dt > 1.25 * T0:       # ticks were skipped (see above)
+            f = T0 / dt
+            a1 = dv_c + f * (b * e1 + self.k_v * switch(s1, eps))
+            a2 = dw_c + f * (b * e2 + self.k_w * switch(s2, eps))
+        else:
+            a1 = dv_c + b * e1 + self.k_v * switch(s1, eps)
+            a2 = dw_c + b * e2 + self.k_w * switch(s2, eps)
         tau_r = self._m11 * a1 + self._m12 * a2     # (55)
         tau_l = self._m21 * a1 + self._m22 * a2
         lim = self.tau_max
