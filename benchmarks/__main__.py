@@ -256,6 +256,10 @@ def summary(res: dict) -> list[dict]:
         add(f"CPU per robot process at N={last_ok['robots']} (mean / max; plant)",
             f"{cpu:.1%} / {last_ok['cpu_per_robot_max']:.1%}; plant {last_ok['cpu_plant']:.1%}"
             if cpu is not None else "-", "1 CPU = 100 %", "", "", None)
+        th = last_ok.get("cpu_per_robot_by_thread") or {}
+        if th:
+            add(f"  by thread at N={last_ok['robots']} (main = control loop; python = Zenoh callbacks)",
+                ", ".join(f"{k} {v:.1%}" for k, v in list(th.items())[:5]), "", "", "", None)
     sim = res["simulator"]
     for n, r in sim["sizes"].items():
         tgt = {"3": TARGETS["sim_rtf_3"], "50": TARGETS["sim_rtf_50"]}.get(n)

@@ -51,6 +51,29 @@ def _cpu_seconds(pid: int) -> float | None:
         return None
 
 
+def _thread_cpu(pid: int) -> dict[str, float]:
+    """CPU seconds per thread of ``pid``, summed by thread name; the main thread (the
+    robot's control loop) is ``main``.  In a robot process the others are Zenoh's: its
+    Rust runtime (``rx-*``, ``tx-*``, ``acc-*``, ``net-*``) and the thread that runs the
+    Python subscriber callbacks (named ``python`` like the process)."""
+    out: dict[str, float] = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                head, rest = f.read().rsplit(")", 1)
+            name = "main" if int(tid) == pid else head.split("(", 1)[1]
+            name = name.rstrip("0123456789").rstrip("-") or name
+            fields = rest.split()
+            out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / CLK_TCK
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
 def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: str = "pub_rx",
              scn=None) -> dict:
     scn = scn or v_formation(n, duration=duration)
@@ -84,6 +107,8 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
     pids: dict[str, int] = {}
     first: dict[str, tuple[float, float]] = {}
     last: dict[str, tuple[float, float]] = {}
+    first_threads: dict[str, dict[str, float]] = {}
+    last_threads: dict[str, dict[str, float]] = {}
     t_ready = None
     settle = min(2.0, duration / 4)
     timeout = duration + 120.0
@@ -113,9 +138,12 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
                 c = _cpu_seconds(pid)
                 if c is None:
                     continue
+                threads = _thread_cpu(pid) if name.startswith("robot") else {}
                 if now - t_ready >= settle and name not in first:   # past the start transient
                     first[name] = (now, c)
+                    first_threads[name] = threads
                 last[name] = (now, c)
+                last_threads[name] = threads
     finally:
         if launcher.poll() is None:
             launcher.kill()
@@ -140,6 +168,14 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
         if t2 - t1 >= 1.0:
             cpu[name] = (c2 - c1) / (t2 - t1)
     robots_cpu = [v for k, v in cpu.items() if k.startswith("robot")]
+    by_thread: dict[str, float] = {}              # mean over the robots, fraction of a CPU
+    for name in first_threads:
+        t1, t2 = first[name][0], last[name][0]
+        if t2 - t1 < 1.0:
+            continue
+        for th, c2 in last_threads[name].items():
+            c1 = first_threads[name].get(th, 0.0)
+            by_thread[th] = by_thread.get(th, 0.0) + (c2 - c1) / (t2 - t1) / max(1, len(robots_cpu))
     metrics = {}
     try:
         metrics = json.loads((out / "metrics.json").read_text())
@@ -176,6 +212,7 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
         "pose_age_per_follower": ages["per_follower"],
         "cpu_per_robot_mean": sum(robots_cpu) / len(robots_cpu) if robots_cpu else None,
         "cpu_per_robot_max": max(robots_cpu) if robots_cpu else None,
+        "cpu_per_robot_by_thread": dict(sorted(by_thread.items(), key=lambda kv: -kv[1])),
         "cpu_plant": cpu.get("plant"), "cpu_total": sum(cpu.values()) if cpu else None,
         "bare_loop_alongside": None if bare_res is None else {
             "overruns": bare_res["overruns"], "ticks": bare_res["ticks"],
@@ -244,7 +281,9 @@ def row_line(r: dict) -> str:
     return (f"N={r['robots']:>3}  {'pass' if r['passed'] else 'FAIL'}  overruns {r['overruns_total']}  "
             f"age p99 pub_rx/tick_rx/use/e2e {'/'.join(_f(a[k]['p99']) for k in AGES)} ms  "
             f"cpu/robot {_f(r['cpu_per_robot_mean'], '{:.1%}')}  plant {_f(r['cpu_plant'], '{:.1%}')}  "
-            f"total {_f(r['cpu_total'], '{:.0%}')}  bare loop alongside: overruns {b.get('overruns')}, "
+            f"total {_f(r['cpu_total'], '{:.0%}')}  (robot by thread: "
+            f"{', '.join(f'{k} {v:.1%}' for k, v in list((r.get('cpu_per_robot_by_thread') or {}).items())[:4])})  "
+            f"bare loop alongside: overruns {b.get('overruns')}, "
             f"jitter p99 {_f((b.get('jitter_ms') or {}).get('p99'), '{:.3f}')} ms"
             + (f"  failed: {', '.join(failed)}" if failed else ""))
 
