@@ -21,6 +21,7 @@ their odometry.
 from __future__ import annotations
 
 import json
+import os
 import threading
 from pathlib import Path
 
@@ -61,6 +62,10 @@ class Writer:
             self._cond.notify()
 
     def _run(self) -> None:
+        try:                  # housekeeping: not at the plant's SCHED_FIFO priority (this thread only)
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except (AttributeError, OSError):
+            pass
         while True:
             with self._cond:
                 while self._pending is None and not self._closing:
