@@ -3,12 +3,12 @@
     python -m benchmarks.skipped_ticks [SCENARIO] [--duration S]
 
 A robot process that overruns skips deadlines, and the plant holds its last torque until
-the next command.  Here every robot either skips each tick with probability p (its torque
-stays applied) or computes only every m-th tick, and the followers' formation error
-(distance to the l-psi slot of the leader's true pose, eq. 22) and the largest speed are
-printed for the sliding-mode controller as built (feedback scaled by nominal_dt / dt on a
-late tick, formation.core.sliding_mode) against the same controller without that scaling,
-in the same run.
+the next command.  Here (``formation.sim.run(skip=...)``) every robot either skips each
+tick with probability p or computes only every m-th tick, and the followers' formation
+error rms (formation.metrics: distance to the l-psi slot of the leader's true pose,
+eq. 22) and the largest speed are printed for the sliding-mode controller as built
+(feedback scaled by nominal_dt / dt on a late tick, formation.core.sliding_mode) against
+the same controller without that scaling, in the same run.
 """
 from __future__ import annotations
 
@@ -19,10 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from formation import sim
-from formation.core.agent import Agent, State
-from formation.core.dynamics import Plant
-from formation.core.world import Obstacles, obstacle_rows
-from formation.metrics import slot_positions
+from formation.metrics import compute_metrics
 from formation.scenario import ScenarioError, load
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,47 +27,22 @@ CASES = (("every tick", 0.0, 1), ("skip p=0.1", 0.1, 1), ("skip p=0.3", 0.3, 1),
          ("every 2nd", 0.0, 2), ("every 3rd", 0.0, 3), ("every 4th", 0.0, 4))
 
 
+def _unscaled(agent) -> None:
+    agent.smc.nominal_dt = None
+
+
 def run(scn, p: float = 0.0, every: int = 1, seed: int = 1, duration: float = 60.0,
         scaled: bool = True) -> dict:
     """Formation error rms per follower (m) and the largest |v| of any robot (m/s)."""
-    rate = scn.control["rate_hz"]
-    dt = 1.0 / rate
-    ids = [r.id for r in scn.robots]
-    index = {rid: i for i, rid in enumerate(ids)}
-    order = [(index[r.id], r, index.get(r.leader)) for r in scn.chain_order()]
-    agents = {r.id: Agent.from_scenario(scn, r.id) for r in scn.robots}
-    if not scaled:
-        for a in agents.values():
-            a.smc.nominal_dt = None
-    plant = Plant.from_scenario(scn)
-    world = Obstacles.from_scenario(scn)
-    near = 2 * scn.robot["body_radius"] + scn.follower["safety_margin"] + sim.SENSE_RANGE + 0.5
     rng = np.random.default_rng(seed)
-    tau = np.zeros((len(ids), 2))
-    err = {r.id: [] for r in scn.robots if r.leader is not None}
-    vmax = 0.0
-    for k in range(int(round(min(duration, scn.duration) * rate))):
-        t = k * dt
-        obstacles = obstacle_rows(world.at(t))
-        s = plant.state
-        rows = s.tolist()
-        states = list(map(State._make, rows))
-        nb = sim._neighbours(s[:, :2], [r[:2] for r in rows], near)
-        for i, r, li in order:
-            if k % every or (k > 0 and rng.random() < p):
-                continue                                  # skipped: the torque stays
-            cmd = agents[r.id].step(t, states[i], states[li] if li is not None else None,
-                                    obstacles, nb[i])
-            tau[i] = cmd.tau_right, cmd.tau_left
-        for i, r, li in order:
-            if li is not None:
-                sx, sy = slot_positions(*s[li, :3], r.separation, r.bearing,
-                                        scn.robot["castor_offset"])
-                err[r.id].append(float(np.hypot(s[i, 0] - sx, s[i, 1] - sy)))
-        vmax = max(vmax, float(np.abs(s[:, 3]).max()))
-        plant.step(tau, dt, t)
-    return {"formation_rms": {rid: float(np.sqrt(np.mean(np.square(e)))) for rid, e in err.items()},
-            "v_max": vmax}
+
+    def skip(k, rid):
+        return bool(k % every) or (p > 0.0 and rng.random() < p)
+
+    r = sim.run(scn, max_time=duration, skip=skip, configure=None if scaled else _unscaled)
+    m = compute_metrics(scn, r.cols, r.wall_time)
+    rms = {int(rid): v["formation_error_rms"] for rid, v in m["robots"].items() if v["role"] == "follower"}
+    return {"formation_rms": rms, "v_max": float(np.abs(r.cols["v"]).max())}
 
 
 def main(argv=None) -> int:

@@ -5,6 +5,10 @@ leader and neighbours), computes wheel torques; then the plant integrates all ro
 the tick.  Followers are stepped after their leaders (chain order) with the leader's state
 at the same instant.  The run ends at ``duration`` or once every robot has been at rest at
 its goal or slot for ``SETTLE`` seconds.
+
+``skip(k, robot_id)`` (optional) models a robot that misses tick k, as an overrunning
+robot process does: it computes nothing and the plant keeps applying its last torque.
+``configure(agent)`` (optional) adjusts each Agent before the run (e.g. a baseline).
 """
 from __future__ import annotations
 
@@ -53,7 +57,8 @@ class Result:
     ticks: int
 
 
-def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
+def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
+        configure=None) -> Result:
     rate = scn.control["rate_hz"]
     dt = 1.0 / rate
     duration = scn.duration if max_time is None else min(max_time, scn.duration)
@@ -62,6 +67,9 @@ def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
     index = {rid: i for i, rid in enumerate(ids)}
     order = [(index[r.id], r, index.get(r.leader)) for r in scn.chain_order()]
     agents = {r.id: Agent.from_scenario(scn, r.id) for r in scn.robots}
+    if configure is not None:
+        for agent in agents.values():
+            configure(agent)
     plant = Plant.from_scenario(scn)
     world = Obstacles.from_scenario(scn)
     n = len(ids)
@@ -78,7 +86,9 @@ def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
                 links[r.id] = Link(spec, seed=link_seed(scn, r.id))
                 beliefs[r.id] = LeaderEstimate(scn.follower["staleness_limit"],
                                                scn.follower["prediction"])
-    steps = [(i, agents[r.id], li, links.get(r.id), beliefs.get(r.id)) for i, r, li in order]
+    steps = [(i, agents[r.id], li, links.get(r.id), beliefs.get(r.id), r.id) for i, r, li in order]
+    last_out: list = [None] * n                   # for skipped ticks: what stays applied
+    last_done = [False] * n
     settled_since: float | None = None
     t0 = time.perf_counter()
     last_print = t0
@@ -92,17 +102,23 @@ def run(scn, progress: bool = False, max_time: float | None = None) -> Result:
         neighbours = _neighbours(s[:, :2], [r[:2] for r in rows], near_range)
         out = [None] * n
         all_done = True
-        for i, agent, li, link, belief in steps:
+        for i, agent, li, link, belief, rid in steps:
             leader = states[li] if li is not None else None
             if link is not None:
                 link.push(t, (k, t, leader))
                 for seq, stamp, sample in link.pop_ready(t):
                     belief.receive(seq, stamp, sample)
                 leader = belief.estimate(t)
+            if skip is not None and last_out[i] is not None and skip(k, rid):
+                out[i] = last_out[i]              # missed tick: the torque stays applied
+                all_done &= last_done[i]
+                continue
             cmd = agent.step(t, states[i], leader, obstacles, neighbours[i])
             ref = cmd.ref
             out[i] = (cmd.tau_right, cmd.tau_left, ref.x, ref.y, ref.theta, cmd.s1, cmd.s2)
             all_done &= cmd.done
+            if skip is not None:
+                last_out[i], last_done[i] = out[i], cmd.done
         cmd_rec[k] = out
         state_rec[k] = s
         if all_done:
