@@ -16,7 +16,11 @@ unicycle, and when an obstacle is no longer near the k_slot term brings it back.
 Safety filter (a first-order control-barrier condition per obstacle/robot): with h the
 surface distance minus the safety margin and n the unit normal pointing away,
 require n . (u - v_obstacle) >= -gamma h; a violated condition is fixed by the smallest
-push along n.
+push along n.  The reference moves along its heading, not along u, so on a filtered tick
+its forward speed is also capped to what keeps every condition along that heading
+(``speed_bound``).  In a 50-robot V formation (formation.generate.v_formation(50)) that
+took the robot-robot collisions of `formation simulate` from 15 to 2 (both the leader
+driving into stopped followers: the leader does not avoid robots).
 """
 from __future__ import annotations
 
@@ -64,6 +68,7 @@ class FollowerPlanner:
         if reach > 0:
             self.angular_accel = min(ANGULAR_ACCEL, 2.0 * cfg["max_accel"] / reach)
         self.filtered = False        # the safety filter changed u on the last tick
+        self._near: list = []        # its barrier conditions (dx, dy, reach, ovx, ovy)
         self.slot_xy = (self.x, self.y)      # the slot of the last tick (set by step)
 
     def slot_motion(self, leader) -> tuple[float, float, float, float, float]:
@@ -137,7 +142,25 @@ class FollowerPlanner:
                 uy += (need - rate) * ny
                 filtered = True
         self.filtered = filtered
+        self._near = near
         return ux, uy
+
+    def speed_bound(self, ct: float, st: float) -> float:
+        """The largest forward speed along the heading (ct, st) that keeps every barrier
+        condition of this tick: a unicycle moves along its heading, not along u, so u
+        meeting n . (u - v_o) >= -gamma h does not make the robot's own motion meet it
+        (while it turns toward u it may still head into the neighbour)."""
+        bound = math.inf
+        for dx, dy, reach, ovx, ovy in self._near:
+            dc = math.hypot(dx, dy)
+            h = dc - reach
+            if h > SENSE_RANGE or dc < 1e-9:
+                continue
+            nx, ny = dx / dc, dy / dc
+            toward = -(nx * ct + ny * st)          # > 0: the heading closes the distance
+            if toward > 1e-9:
+                bound = min(bound, max(0.0, (GAMMA * h + nx * ovx + ny * ovy) / toward))
+        return bound
 
     def hold(self, dt: float):
         """No usable leader pose: decelerate the reference to a controlled stop."""
@@ -160,6 +183,8 @@ class FollowerPlanner:
                                      math.sqrt(1.6 * self.angular_accel * abs(err))), err)
             if math.cos(err) > 0.0:
                 v_des = ux * ct + uy * st                    # eq. (11), k_p = 1
+                if self.filtered:
+                    v_des = min(v_des, self.speed_bound(ct, st))
                 w_des = motion[4] + turn
             elif (math.hypot(motion[0] - self.x, motion[1] - self.y) < WAIT_RADIUS
                   and not self.filtered):

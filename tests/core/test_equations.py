@@ -177,3 +177,25 @@ def test_plant_scalar_and_vector_paths_agree():
     finally:
         dyn.SCALAR_MAX_ROBOTS = old
     assert np.allclose(a.state, b.state, atol=1e-9)
+
+
+def test_follower_reference_does_not_drive_into_a_robot_beside_its_way():
+    """A robot stands just off the reference's path while the reference turns toward its
+    slot behind it.  The reference is a unicycle that turns toward the filtered u only
+    gradually, so its own motion along its heading (not only u) must meet the barrier
+    condition.  (This case, found by a random search over starts whose approach already
+    met the barrier, went 0.26 m inside the margin when only u was filtered.)"""
+    from formation.core.agent import State
+    from formation.scenario import SECTIONS
+    cfg = {k: d for k, (_, d) in SECTIONS["follower"].items()}
+    f = FollowerPlanner((0.0, 0.0, 0.0), 1.0, math.pi, cfg, 0.2)
+    f.v = 0.193
+    ox, oy = 0.854, 0.101                        # the other robot, standing
+    lx, ly, lth, lv = 2.662, -1.963, -2.776, 0.003
+    reach = 2 * 0.2 + cfg["safety_margin"]
+    closest = math.inf
+    for k in range(300):
+        leader = State(lx + lv * math.cos(lth) * 0.01 * k, ly + lv * math.sin(lth) * 0.01 * k, lth, lv, 0.0)
+        x, y, *_ = f.step(leader, (np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2))), [(ox, oy)], 0.01)
+        closest = min(closest, math.hypot(x - ox, y - oy) - reach)
+    assert closest > -0.05, closest             # (the margin is what absorbs the rest)
