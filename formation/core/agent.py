@@ -69,7 +69,9 @@ class Agent:
                                          clearance=params.body_radius + leader_clearance,
                                          reach=leader_reach,
                                          follower_speed=follower_cfg["max_speed"],
-                                         follower_accel=follower_cfg["max_accel"])
+                                         follower_accel=follower_cfg["max_accel"],
+                                         body=params.body_radius,
+                                         robot_margin=follower_cfg["safety_margin"])
             self.goal_tolerance = planner_cfg["goal_tolerance"]
         else:
             self.planner = FollowerPlanner(spec.start, spec.separation, spec.bearing,
@@ -103,7 +105,7 @@ class Agent:
         x, y, th, v, w = own
         planner = self.planner
         if self.role == "leader":
-            xr, yr, thr, vr, wr = planner.step(obstacles, dt)
+            xr, yr, thr, vr, wr = planner.step(obstacles, dt, neighbours)
             done = (planner.arrived and abs(v) < REST_SPEED and abs(w) < REST_SPEED
                     and math.hypot(x - planner.gx, y - planner.gy) <= self.goal_tolerance)
         else:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 
 from .kanayama import wrap
+from .slot import robots_near, speed_bound
 from .world import obstacle_rows
 
 HORIZON = 3.0            # s, look-ahead for moving obstacles
@@ -30,7 +31,8 @@ SLOT_SPEED_SHARE = 0.6   # share of the followers' top speed a turning leader ma
 
 class LeaderPlanner:
     def __init__(self, start, goal, cfg: dict, clearance: float, reach: float = 0.0,
-                 follower_speed: float = 1.0, follower_accel: float = 1.0):
+                 follower_speed: float = 1.0, follower_accel: float = 1.0,
+                 body: float = 0.2, robot_margin: float = 0.3):
         """``clearance``: radius kept clear around the reference path (body + formation).
 
         ``reach``: the largest separation of a follower.  Turning the leader at w moves a
@@ -44,6 +46,7 @@ class LeaderPlanner:
         self.clearance = clearance
         self.reach = reach
         self.follower_speed = follower_speed
+        self.body, self.robot_margin = body, robot_margin     # for the other robots
         self.angular_accel = ANGULAR_ACCEL
         if reach > 0:
             self.angular_accel = min(ANGULAR_ACCEL, 0.5 * follower_accel / reach)
@@ -109,8 +112,12 @@ class LeaderPlanner:
         scale = c["max_speed"] / max(norm, 1.0)
         return fx * scale, fy * scale
 
-    def step(self, obstacles, dt: float):
-        """Advance the reference by dt; returns (x, y, theta, v, w)."""
+    def step(self, obstacles, dt: float, neighbours=None):
+        """Advance the reference by dt; returns (x, y, theta, v, w).
+
+        ``neighbours`` ((K, 2) xy of the other robots): the forward speed is capped by
+        the followers' barrier condition toward each (slot.speed_bound), so a leader
+        that turns back into its own formation does not drive into a robot."""
         c = self.cfg
         dist = math.hypot(self.gx - self.x, self.gy - self.y)
         if self.arrived or dist <= 0.25 * c["goal_tolerance"]:
@@ -123,6 +130,10 @@ class LeaderPlanner:
             speed = math.hypot(ux, uy)
             w_des = c["k_theta"] * wrap(math.atan2(uy, ux) - self.theta) if speed > 1e-6 else 0.0
             v_des = min(c["max_speed"], max(0.0, v_des))
+            if neighbours is not None and len(neighbours):
+                near = robots_near(self.x, self.y, neighbours, self.body, self.robot_margin)
+                if near:
+                    v_des = min(v_des, speed_bound(near, ct, st))
             w_max = c["max_turn_rate"]
             if self.reach > 0:        # keep every slot's speed within the followers' limit
                 w_max = min(w_max, max(0.05, (SLOT_SPEED_SHARE * self.follower_speed - self.v) / self.reach))

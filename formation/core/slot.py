@@ -49,6 +49,43 @@ def slot_velocity(thl, vl, wl, separation, bearing, d=0.0):
             vl * math.sin(thl) + wl * (-d * math.cos(thl) + separation * math.cos(a)))
 
 
+def speed_bound(near, ct: float, st: float) -> float:
+    """The largest forward speed along the heading (ct, st) that keeps every barrier
+    condition in ``near`` ((dx, dy, reach, ovx, ovy): reference minus centre, radius +
+    body + margin, the other's velocity).  A unicycle moves along its heading, not along
+    u, so u meeting n . (u - v_o) >= -gamma h does not make the robot's own motion meet
+    it (while it turns toward u it may still head into the other)."""
+    bound = math.inf
+    for dx, dy, reach, ovx, ovy in near:
+        dc = math.hypot(dx, dy)
+        h = dc - reach
+        if h > SENSE_RANGE or dc < 1e-9:
+            continue
+        nx, ny = dx / dc, dy / dc
+        toward = -(nx * ct + ny * st)              # > 0: the heading closes the distance
+        if toward > 1e-9:
+            bound = min(bound, max(0.0, (GAMMA * h + nx * ovx + ny * ovy) / toward))
+    return bound
+
+
+def robots_near(x: float, y: float, neighbours, body: float, margin: float) -> list:
+    """Barrier conditions (dx, dy, reach, 0, 0) of the other robots near (x, y) (per-axis
+    box); ``neighbours``: (K, 2) xy, an array or a list of pairs."""
+    pairs = neighbours
+    if not isinstance(pairs, list) and hasattr(pairs, "tolist"):    # numpy (K, 2)
+        pairs = pairs.tolist()
+    reach = 2 * body + margin
+    box = reach + SENSE_RANGE
+    out = []
+    for nx, ny in pairs:
+        dx = x - nx
+        if abs(dx) < box:
+            dy = y - ny
+            if abs(dy) < box:
+                out.append((dx, dy, reach, 0.0, 0.0))
+    return out
+
+
 class FollowerPlanner:
     def __init__(self, start, separation: float, bearing: float, cfg: dict,
                  body_radius: float, castor_offset: float = 0.0, reach: float = 0.0):
@@ -116,17 +153,7 @@ class FollowerPlanner:
                 if abs(dy) < box:
                     near.append((dx, dy, ro + body + margin, ovx, ovy))
         if neighbours is not None:
-            pairs = neighbours
-            if not isinstance(pairs, list) and hasattr(pairs, "tolist"):    # numpy (K, 2)
-                pairs = pairs.tolist()
-            reach = 2 * body + margin
-            box = reach + SENSE_RANGE
-            for nx, ny in pairs:
-                dx = x - nx
-                if abs(dx) < box:
-                    dy = y - ny
-                    if abs(dy) < box:
-                        near.append((dx, dy, reach, 0.0, 0.0))
+            near += robots_near(x, y, neighbours, body, margin)
         filtered = False
         hypot = math.hypot
         for dx, dy, reach, ovx, ovy in near:     # the barrier conditions
@@ -147,20 +174,8 @@ class FollowerPlanner:
 
     def speed_bound(self, ct: float, st: float) -> float:
         """The largest forward speed along the heading (ct, st) that keeps every barrier
-        condition of this tick: a unicycle moves along its heading, not along u, so u
-        meeting n . (u - v_o) >= -gamma h does not make the robot's own motion meet it
-        (while it turns toward u it may still head into the neighbour)."""
-        bound = math.inf
-        for dx, dy, reach, ovx, ovy in self._near:
-            dc = math.hypot(dx, dy)
-            h = dc - reach
-            if h > SENSE_RANGE or dc < 1e-9:
-                continue
-            nx, ny = dx / dc, dy / dc
-            toward = -(nx * ct + ny * st)          # > 0: the heading closes the distance
-            if toward > 1e-9:
-                bound = min(bound, max(0.0, (GAMMA * h + nx * ovx + ny * ovy) / toward))
-        return bound
+        condition of this tick (see :func:`speed_bound`)."""
+        return speed_bound(self._near, ct, st)
 
     def hold(self, dt: float):
         """No usable leader pose: decelerate the reference to a controlled stop."""
