@@ -18,9 +18,10 @@ surface distance minus the safety margin and n the unit normal pointing away,
 require n . (u - v_obstacle) >= -gamma h; a violated condition is fixed by the smallest
 push along n.  The reference moves along its heading, not along u, so on a filtered tick
 its forward speed is also capped to what keeps every condition along that heading
-(``speed_bound``).  In a 50-robot V formation (formation.generate.v_formation(50)) that
-took the robot-robot collisions of `formation simulate` from 15 to 2 (both the leader
-driving into stopped followers: the leader does not avoid robots).
+(``speed_bound``; the leader planner caps its speed the same way toward the other
+robots).  In a 50-robot V formation (formation.generate.v_formation(50)) the follower cap
+took the robot-robot collisions of `formation simulate` from 15 to 2, the leader's (which
+had driven into stopped followers) to 0.
 """
 from __future__ import annotations
 
@@ -172,11 +173,6 @@ class FollowerPlanner:
         self._near = near
         return ux, uy
 
-    def speed_bound(self, ct: float, st: float) -> float:
-        """The largest forward speed along the heading (ct, st) that keeps every barrier
-        condition of this tick (see :func:`speed_bound`)."""
-        return speed_bound(self._near, ct, st)
-
     def hold(self, dt: float):
         """No usable leader pose: decelerate the reference to a controlled stop."""
         return self._advance(0.0, 0.0, dt)
@@ -199,7 +195,7 @@ class FollowerPlanner:
             if math.cos(err) > 0.0:
                 v_des = ux * ct + uy * st                    # eq. (11), k_p = 1
                 if self.filtered:
-                    v_des = min(v_des, self.speed_bound(ct, st))
+                    v_des = min(v_des, speed_bound(self._near, ct, st))
                 w_des = motion[4] + turn
             elif (math.hypot(motion[0] - self.x, motion[1] - self.y) < WAIT_RADIUS
                   and not self.filtered):
