@@ -123,8 +123,6 @@ class Robot:
         self.t0: float | None = None
         self.pub_pose = session.declare_publisher(keys.pose_key(team, robot_id))
         self.pub_status = session.declare_publisher(keys.status_key(team, robot_id))
-        self.sub_poses = session.declare_subscriber(keys.all_poses_key(team), self._on_pose)
-        self.sub_world = session.declare_subscriber(keys.obstacles_key(team), self._on_world)
         # leader poses through the scenario's impaired [link] into the core's estimate
         self.leader_link = faults.LeaderLink(scn, robot_id, scn.follower["staleness_limit"],
                                              scn.follower["prediction"])
@@ -169,6 +167,10 @@ class Robot:
         self.leader_rx: list[tuple[int, float]] = []      # (seq, clock) our leader's poses arrived
         self.loop: FixedRateLoop | None = None
         self.exit_reason = "running"
+        # subscribe last: a sample may arrive at once, and its callback (on Zenoh's thread)
+        # uses the state above (a pose in the middle of __init__ once hit a missing attribute)
+        self.sub_poses = session.declare_subscriber(keys.all_poses_key(team), self._on_pose)
+        self.sub_world = session.declare_subscriber(keys.obstacles_key(team), self._on_world)
 
     # --- Zenoh callbacks (zenoh threads) ------------------------------------------------
     def _on_pose(self, sample) -> None:

@@ -139,3 +139,47 @@ def test_neighbour_positions_follow_the_coasting_arc_up_to_the_horizon():
     assert np.allclose(far, neighbour_positions([last], now=10.0 + 1.0))
     assert np.allclose(neighbour_positions([last], now=9.0), [[last.x, last.y]])   # future stamp
     assert neighbour_positions([], now=1.0).shape == (0, 2)
+
+
+def test_a_sample_arriving_while_the_robot_is_built_is_handled():
+    """Zenoh may call a subscriber's callback at once, on its own thread, while the
+    constructor is still running: every attribute the callbacks use must exist before the
+    subscription (a pose in the middle of Robot.__init__ once raised AttributeError)."""
+    from pathlib import Path
+
+    from agents.robot import Robot
+    from formation.clock import RealClock
+    from formation.scenario import load
+    from protocol import keys
+    from protocol.messages import Pose
+    from protocol.zenoh_config import open_session
+
+    class Sample:
+        def __init__(self, key, payload):
+            self.key_expr, self.payload = key, payload
+
+    class EagerSession:                       # delivers one sample inside declare_subscriber
+        def __init__(self, session, team):
+            self._s, self._team = session, team
+
+        def declare_subscriber(self, key, cb, *a, **kw):
+            sub = self._s.declare_subscriber(key, cb, *a, **kw)
+            if key == keys.all_poses_key(self._team):
+                cb(Sample(keys.pose_key(self._team, 1),
+                          Pose(1, 7, 0.0, 5.0, 5.0, 0.7, 0.0, 0.0, "run").encode()))
+            return sub
+
+        def __getattr__(self, name):
+            return getattr(self._s, name)
+
+    scn = load(Path(__file__).resolve().parents[2] / "scenarios" / "paper-static.toml")
+    session = open_session()
+    try:
+        r = Robot(scn, 2, RealClock(), None, EagerSession(session, "unit-eager"), "unit-eager", None)
+        assert r.poses[1].seq == 7 and r.counters["zenoh_errors"] == 0
+        for sub in (r.sub_poses, r.sub_world):
+            sub.undeclare()
+        if r.leader_watch is not None:
+            r.leader_watch.close()
+    finally:
+        session.close()
