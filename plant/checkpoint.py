@@ -46,7 +46,6 @@ class Writer:
         self._cond = threading.Condition()
         self._pending: bytes | None = None
         self._closing = False
-        self._busy = False
         self.written = 0
         self.superseded = 0
         self.errors = 0
@@ -73,24 +72,11 @@ class Writer:
                 if self._pending is None:
                     return
                 data, self._pending = self._pending, None
-                self._busy = True
             try:
                 self._write(self.path, data)
-                ok = True
+                self.written += 1
             except OSError:
-                ok = False
-            with self._cond:
-                self._busy = False
-                if ok:
-                    self.written += 1
-                else:
-                    self.errors += 1
-                self._cond.notify_all()
-
-    def flush(self, timeout: float | None = None) -> bool:
-        """Wait until the newest document is on disk (False on timeout)."""
-        with self._cond:
-            return self._cond.wait_for(lambda: self._pending is None and not self._busy, timeout)
+                self.errors += 1
 
     def close(self, timeout: float = 5.0) -> None:
         """Write what is pending, then end the thread (bounded: a dead disk must not hang

@@ -37,7 +37,7 @@ def test_a_failing_disk_is_counted_not_raised(tmp_path):
 
     w = Writer(tmp_path / "cp.json", write=broken)
     w.submit(b"{}")
-    assert w.flush(10)
-    w.close()
+    w.close(10)
+    assert not w._thread.is_alive()             # the failed write did not hang it
     assert w.counters()["checkpoint_errors"] == 1
     assert not (tmp_path / "cp.json").exists()
