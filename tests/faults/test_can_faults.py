@@ -123,9 +123,9 @@ probability = 0.5
                   **{k: v for k, v in pt["counters"].items() if k in ("sensor_late", "checkpoint_superseded")}}
     print(f"\ndrop 0.3 rx + duplicate 0.5 tx on robot 2, delay 20 ms rx on robot 3, duplicate 0.5 rx "
           f"on robot 1: formation error rms in the window {rms}; {c}; {sf}; plant {plant_late}")
-    # a hold is the faults' doing unless the plant itself was late then: a plant that
-    # stalls >= 0.1 s (the whole machine stalling, seen once in CI) silences the feedback
-    # of every robot, and holding is then the right answer
+    # a hold is the faults' doing unless the plant itself was late then: a plant stalled
+    # for 0.1 s (its disk write in the loop did that once in CI) silences the feedback of
+    # every robot, and holding is then the right answer (excused: a stall >= 50 ms)
     d = np.load(s.out / "plant.npz")
     stalls = [(float(c), float(c + lat / 1e3 * s.speed + 0.05)) for c, lat in zip(d["sensor_clock"], d["sensor_latency_ms"])
               if lat >= 50.0]
