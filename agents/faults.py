@@ -8,10 +8,8 @@
 * :class:`Rejects`: rejected input (garbage on a Zenoh key, wrong schema version, NaN/inf,
   CAN frames with a wrong DLC or unknown id, ...) counted per source and kind, one log
   line per kind, never an exception.
-* :class:`SafeStop`: brake to rest on the nominal model when the robot's own feedback is
-  gone or fails its E2E checks (zero torque is *not* a stop: the plant has no friction).
-  With encoder estimates still arriving it brakes on the measured (v, w); without them it
-  brakes open loop, predicting (v, w) from the torques it commands.
+* :class:`SafeStop`, :class:`VelocityPredictor` (re-exported from the core,
+  formation.core.safe_stop): the controlled stop and the torque-driven (v, w) prediction.
 * :func:`agent_at`: the control core started from a given pose (a robot restarted mid-run
   joins from where it stands, not from its scenario start pose).
 * :func:`wrap_bus`: the CAN bus through :class:`protocol.fault_bus.FaultBus` when the
@@ -26,13 +24,10 @@ import sys
 import threading
 
 from formation.core.agent import Agent, State
-from formation.core.dynamics import input_matrix, input_matrix_inverse
 from formation.core.leader_estimate import LeaderEstimate
 from formation.core.link import Link, LinkSpec, link_seed  # noqa: F401 (re-exported)
+from formation.core.safe_stop import SafeStop, VelocityPredictor  # noqa: F401 (re-exported)
 
-STOP_DECEL = 1.0          # m/s^2 of the safe stop
-STOP_ALPHA = 2.0          # rad/s^2
-REST = 0.005              # m/s, rad/s: the safe stop holds zero torque below this
 
 
 class LeaderLink:
@@ -101,70 +96,6 @@ class Rejects:
     def snapshot(self) -> dict[str, int]:
         with self.lock:
             return dict(self.counts)
-
-
-class SafeStop:
-    """Wheel torques that bring (v, w) to zero at STOP_DECEL / STOP_ALPHA."""
-
-    def __init__(self, params, rate_hz: float):
-        self.E = input_matrix(params)
-        self.Einv = input_matrix_inverse(params)
-        self.lim = params.max_wheel_torque
-        self.T = 1.0 / rate_hz
-        self.v = self.w = 0.0
-        self.active = False
-
-    def start(self, v: float, w: float) -> None:
-        self.v, self.w, self.active = float(v), float(w), True
-
-    def step(self, v: float | None = None, w: float | None = None) -> tuple[float, float, bool]:
-        """One tick: (tau_right, tau_left, at_rest).  Pass the measured (v, w) when the
-        encoders still report; without them the model's prediction is used."""
-        if v is not None:
-            self.v, self.w = float(v), float(w)
-        T = self.T
-        a_v = -math.copysign(min(abs(self.v) / T, STOP_DECEL), self.v)
-        a_w = -math.copysign(min(abs(self.w) / T, STOP_ALPHA), self.w)
-        if abs(self.v) < REST and abs(self.w) < REST:
-            a_v = a_w = 0.0
-        tr = self.Einv[0, 0] * a_v + self.Einv[0, 1] * a_w
-        tl = self.Einv[1, 0] * a_v + self.Einv[1, 1] * a_w
-        tr = max(-self.lim, min(self.lim, tr))
-        tl = max(-self.lim, min(self.lim, tl))
-        # what the nominal model says these torques do over one tick
-        self.v += (self.E[0, 0] * tr + self.E[0, 1] * tl) * T
-        self.w += (self.E[1, 0] * tr + self.E[1, 1] * tl) * T
-        return tr, tl, abs(self.v) < REST and abs(self.w) < REST
-
-
-class VelocityPredictor:
-    """(v, w) of the robot from its encoders when they report, otherwise from the nominal
-    model driven by the torques it commanded (the plant's wheels are frictionless, so a
-    held-constant (v, w) is wrong the moment the torque is not zero).  The torque sent at
-    time t acts until the next command (across skipped ticks too)."""
-
-    def __init__(self, params, rate_hz: float):
-        self.E = input_matrix(params)
-        self.lim = params.max_wheel_torque
-        self.v = self.w = 0.0
-        self.t: float | None = None       # time (v, w) refer to
-        self.a = (0.0, 0.0)               # (v', w') of the torque in force
-        self.stale = 0                    # commands since the last measurement
-
-    def measured(self, v: float, w: float, t: float) -> None:
-        self.v, self.w, self.t, self.stale = float(v), float(w), float(t), 0
-
-    def at(self, t: float) -> tuple[float, float]:
-        dt = 0.0 if self.t is None else max(0.0, t - self.t)
-        return self.v + self.a[0] * dt, self.w + self.a[1] * dt
-
-    def commanded(self, tau_right: float, tau_left: float, t: float) -> None:
-        self.v, self.w = self.at(t)
-        self.t = float(t)
-        tr = max(-self.lim, min(self.lim, tau_right))
-        tl = max(-self.lim, min(self.lim, tau_left))
-        self.a = (self.E[0, 0] * tr + self.E[0, 1] * tl, self.E[1, 0] * tr + self.E[1, 1] * tl)
-        self.stale += 1
 
 
 def agent_at(scn, robot_id: int, pose: tuple[float, float, float]) -> Agent:

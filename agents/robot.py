@@ -70,9 +70,11 @@ POSE_TIMEOUT_TICKS = 10     # E2E timeout of the localisation fix, in control pe
 POSE_MAX_DELTA = POSE_TIMEOUT_TICKS
 FATAL_AXIS_ERRORS = cc.AXIS_ERROR_ESTOP_REQUESTED
 ENCODER_JUMP = 0.5          # m or rad of wheel travel between two bursts: not motion, a reset
-MODE_CODES = {"arming": 0, "run": 1, "hold": 2, "done": 3, "fault": 4, "stopping": 5}
+MODE_CODES = {"arming": 0, "run": 1, "hold": 2, "done": 3, "fault": 4, "stopping": 5,
+              "overload": 6, "halted": 7}
 CAN_MODE = {"arming": cc.MODE_WAITING, "run": cc.MODE_RUNNING, "hold": cc.MODE_WAITING,
-            "done": cc.MODE_DONE, "fault": cc.MODE_FAULT, "stopping": cc.MODE_WAITING}
+            "done": cc.MODE_DONE, "fault": cc.MODE_FAULT, "stopping": cc.MODE_WAITING,
+            "overload": cc.MODE_FAULT, "halted": cc.MODE_FAULT}
 
 
 class ArmError(RuntimeError):
@@ -366,6 +368,7 @@ class Robot:
     def all_counters(self) -> dict[str, int]:
         """The loop's counters, per-kind rejects, leader link/estimate and CAN faults."""
         c = dict(self.counters)
+        c["resumes"] = self.agent.resumes
         c.update(self.rejects.snapshot())
         c.update(self.leader_link.counters())
         if isinstance(self.bus, FaultBus):
@@ -578,7 +581,8 @@ class Robot:
                         # coasted while the plant was down): the core starts from here at rest
                         self.agent = faults.agent_at(self.scn, self.rid, (own.x, own.y, own.theta))
                         self.counters["reseeds"] = self.counters.get("reseeds", 0) + 1
-                    else:                     # a short gap: go on, no reference jump
+                    else:                     # the reference and the surface restart from
+                        self.agent.resume(own)    # where the brake left the robot
                         self.agent.last_t = t - T
                 w_ = self.world
                 dtw = t - w_.t
@@ -593,6 +597,13 @@ class Robot:
                 # a follower without a usable leader runs the core's controlled stop
                 self.mode = "done" if cmd.done else ("hold" if leader_why else "run")
                 self.reason = leader_why
+                if self.agent.halted is not None:     # envelope or overload: braking for good
+                    halted = self.agent.halted
+                    self.mode = "overload" if halted.startswith("overload") else "halted"
+                    if not self.counters.get("halts"):
+                        self.counters["halts"] = 1
+                        runtime.log(f"robot{self.rid}", f"controlled stop: {halted}")
+                    self.reason = halted
                 self.publish_pose(now, own)
                 if k < self.n_rec:
                     r = cmd.ref

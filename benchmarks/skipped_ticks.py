@@ -27,7 +27,14 @@ CASES = (("every tick", 0.0, 1), ("skip p=0.1", 0.1, 1), ("skip p=0.3", 0.3, 1),
          ("every 2nd", 0.0, 2), ("every 3rd", 0.0, 3), ("every 4th", 0.0, 4))
 
 
+def _controller_only(agent) -> None:
+    """This benchmark measures the controller under skipped ticks, so the overload
+    monitor (which would stop an agent that misses this many) is switched off."""
+    agent.overload.min_late = 1 << 30
+
+
 def _unscaled(agent) -> None:
+    _controller_only(agent)
     agent.smc.nominal_dt = None
 
 
@@ -39,7 +46,8 @@ def run(scn, p: float = 0.0, every: int = 1, seed: int = 1, duration: float = 60
     def skip(k, rid):
         return bool(k % every) or (p > 0.0 and rng.random() < p)
 
-    r = sim.run(scn, max_time=duration, skip=skip, configure=None if scaled else _unscaled)
+    r = sim.run(scn, max_time=duration, skip=skip,
+                configure=_controller_only if scaled else _unscaled)
     m = compute_metrics(scn, r.cols, r.wall_time)
     rms = {int(rid): v["formation_error_rms"] for rid, v in m["robots"].items() if v["role"] == "follower"}
     return {"formation_rms": rms, "v_max": float(np.abs(r.cols["v"]).max())}

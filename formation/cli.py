@@ -2,8 +2,10 @@
 
 The Zenoh router of a deployment is `python -m protocol.zenoh_config router`.
 
-User mistakes (a bad scenario, a missing file, a bad option) end with one line on stderr
-and exit status 2, never a traceback.
+Exit status: 0 the run passed; 1 a process of the run failed (launch); 2 a user mistake
+(a bad scenario, a missing file, a bad option: one line on stderr, never a traceback);
+3 the run broke a safety invariant (a collision, or a robot beyond its physical
+envelope: formation.metrics.safety_failures); 130 interrupted.
 """
 from __future__ import annotations
 
@@ -16,6 +18,19 @@ from .scenario import ScenarioError, load
 
 class UsageError(Exception):
     """A command-line mistake: printed as one line, exit status 2."""
+
+
+EXIT_SAFETY = 3
+
+
+def safety_exit(prog: str, metrics: dict) -> int:
+    """EXIT_SAFETY (with one line per reason on stderr) if the run broke a safety
+    invariant, else 0."""
+    from .metrics import safety_failures
+    why = safety_failures(metrics)
+    for line in why:
+        print(f"formation {prog}: safety: {line}", file=sys.stderr)
+    return EXIT_SAFETY if why else 0
 
 
 def _default_out(scn) -> Path:
@@ -40,7 +55,7 @@ def cmd_simulate(args) -> int:
     if not args.no_figures:
         write_figures(scn, result.cols, out, metrics=metrics)
     print(summary_table(metrics))
-    return 0
+    return safety_exit("simulate", metrics)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,7 +79,8 @@ _EXTRA_COMMANDS: list = []
 
 
 def _register_optional() -> None:
-    for mod in ("formation.sweep", "formation.launch", "agents.robot", "plant.process"):
+    for mod in ("formation.sweep", "formation.campaign", "formation.launch", "agents.robot",
+                "plant.process"):
         try:
             module = __import__(mod, fromlist=["register_cli"])
         except ImportError:

@@ -132,6 +132,11 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float) ->
     ``collisions_robot``, ``min_robot_center_distance``; per robot ``min_robot_distance``
     (to any other robot, body surfaces), ``chattering_index`` (mean over the two wheels,
     sign changes per second), ``final_distance_to_goal`` (leaders).
+
+    Safety: per robot ``max_speed`` and ``max_turn_rate`` (|v|, |w| of the true state) and
+    ``envelope_violations`` (transitions into |v| or |w| above its role's limit + 10 %,
+    formation.core.envelope); the run-level ``envelope_violations`` sums them.  A run
+    with collisions or envelope violations fails (``safety_failures``).
     """
     ids = [r.id for r in scn.robots]
     grid = grid_from_rows(cols, ids)
@@ -185,6 +190,14 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float) ->
     # --- formation ---
     ferr = formation_errors(scn, grid)
 
+    # --- physical envelope (true state) ---
+    from formation.core.envelope import MARGIN, role_limits
+    V, W = np.abs(grid["v"]), np.abs(grid["w"])
+    env_events = np.zeros(N, dtype=np.int64)
+    if T:
+        lim = np.array([role_limits(scn, r.role) for r in scn.robots]) * (1.0 + MARGIN)
+        env_events = _events((V > lim[:, 0]) | (W > lim[:, 1]))
+
     # --- goals ---
     tol = float(scn.planner["goal_tolerance"])
     robots: dict[str, dict[str, Any]] = {}
@@ -207,6 +220,9 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float) ->
             r["formation_error_rms"] = _num(_rms(e))
             r["formation_error_max"] = _num(np.fmax.reduce(e)) if T else None
         r["min_obstacle_clearance"] = _num(min_clear[k])
+        r["max_speed"] = _num(np.fmax.reduce(V[:, k])) if T else None
+        r["max_turn_rate"] = _num(np.fmax.reduce(W[:, k])) if T else None
+        r["envelope_violations"] = int(env_events[k])
         r["torque_rms"] = _num(tau_rms[k])
         r["min_robot_distance"] = _num(min_center[k] - 2 * body)
         r["chattering_index"] = _num(0.5 * (chattering_index(grid["tau_right"][:, k], t)
@@ -230,4 +246,18 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float) ->
         "collisions_obstacle": coll_obs,
         "collisions_robot": coll_rob,
         "min_robot_center_distance": _num(overall_center),
+        "envelope_violations": int(env_events.sum()),
     }
+
+
+def safety_failures(metrics: Mapping[str, Any]) -> list[str]:
+    """Why a run failed its safety invariants (empty: it did not): collisions and
+    robots beyond their physical envelope.  Such a run must not exit 0."""
+    out = []
+    if metrics.get("collisions"):
+        out.append(f"{metrics['collisions']} collision(s)")
+    for rid, r in sorted(metrics.get("robots", {}).items()):
+        if r.get("envelope_violations"):
+            out.append(f"robot {rid} beyond its envelope (max speed {r.get('max_speed') or 0:.2f} m/s, "
+                       f"turn rate {r.get('max_turn_rate') or 0:.2f} rad/s)")
+    return out

@@ -194,6 +194,7 @@ _TABLE = (  # (heading, width, getter)
     ("form_max", 9, lambda rid, r: r.get("formation_error_max")),
     ("min_clr", 9, lambda rid, r: r.get("min_obstacle_clearance")),
     ("tau_rms", 9, lambda rid, r: r.get("torque_rms")),
+    ("v_max", 7, lambda rid, r: r.get("max_speed")),
     ("goal", 5, lambda rid, r: r.get("reached_goal")),
     ("t_goal", 8, lambda rid, r: r.get("time_to_goal")),
 )
@@ -224,7 +225,8 @@ def summary_table(metrics: Mapping[str, Any]) -> str:
         f"(obstacle {metrics.get('collisions_obstacle', '-')}, "
         f"robot {metrics.get('collisions_robot', '-')}), "
         f"min obstacle clearance {num(metrics.get('min_obstacle_clearance'), '.3f')} m, "
-        f"min robot distance {num(metrics.get('min_robot_distance'), '.3f')} m (body surfaces)",
+        f"min robot distance {num(metrics.get('min_robot_distance'), '.3f')} m (body surfaces), "
+        f"envelope violations {metrics.get('envelope_violations', '-')}",
     ]
     head = " ".join(h.rjust(w) for h, w, _ in _TABLE)
     lines += [head, "-" * len(head)]

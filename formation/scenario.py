@@ -50,6 +50,7 @@ SECTIONS: dict[str, dict[str, tuple[str, Any]]] = {
         "physics_rate_hz": ("float+", 1000.0),
         "pose_noise": ("float0", 0.0),         # std of localisation noise on x, y (m); theta gets /5
         "watchdog_timeout": ("float+", 0.1),   # s, axis watchdog (ODrive-like)
+        "watchdog_brake": ("float0", 0.3),     # N m an expired axis brakes its wheel with
     },
     "control": {
         "rate_hz": ("float+", 100.0),

@@ -6,9 +6,13 @@ the tick.  Followers are stepped after their leaders (chain order) with the lead
 at the same instant.  The run ends at ``duration`` or once every robot has been at rest at
 its goal or slot for ``SETTLE`` seconds.
 
-``skip(k, robot_id)`` (optional) models a robot that misses tick k, as an overrunning
-robot process does: it computes nothing and the plant keeps applying its last torque.
-``configure(agent)`` (optional) adjusts each Agent before the run (e.g. a baseline).
+``skip(k, robot_id)`` (optional) models a robot that misses tick k, as an overrunning or
+frozen robot process does: it computes nothing and publishes no pose; the plant keeps
+applying its last torque until the axis watchdog ([plant] watchdog_timeout) expires, and
+from then on brakes the wheels (formation.core.dynamics.watchdog_brake), as the plant
+process's axes do.  With ``skip`` every follower hears its leader through a
+LeaderEstimate (staleness, prediction), so a frozen leader's followers stop as they do
+in the processes.  ``configure(agent)`` (optional) adjusts each Agent before the run.
 """
 from __future__ import annotations
 
@@ -19,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .core.agent import Agent, State
-from .core.dynamics import Plant
+from .core.dynamics import Plant, watchdog_brake, wheel_speeds
 from .core.leader_estimate import LeaderEstimate
 from .core.link import Link, LinkSpec, link_seed
 from .core.slot import SENSE_RANGE
@@ -55,6 +59,8 @@ class Result:
     wall_time: float
     sim_time: float
     ticks: int
+    halted: dict = None           # robot id -> why its agent halted (envelope), if it did
+    resumes: dict = None          # robot id -> steps its agent restarted after a gap
 
 
 def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
@@ -84,11 +90,17 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
             spec = LinkSpec.from_scenario(scn, r.id)
             if not spec.ideal:
                 links[r.id] = Link(spec, seed=link_seed(scn, r.id))
+            if not spec.ideal or skip is not None:
                 beliefs[r.id] = LeaderEstimate(scn.follower["staleness_limit"],
                                                scn.follower["prediction"])
     steps = [(i, agents[r.id], li, links.get(r.id), beliefs.get(r.id), r.id) for i, r, li in order]
     last_out: list = [None] * n                   # for skipped ticks: what stays applied
     last_done = [False] * n
+    last_run = [0.0] * n                          # time of each robot's last executed tick
+    ran = [True] * n                              # executed this tick (published its pose)
+    params = plant.params
+    wd_timeout = scn.plant["watchdog_timeout"]
+    wd_brake = scn.plant["watchdog_brake"]
     settled_since: float | None = None
     t0 = time.perf_counter()
     last_print = t0
@@ -105,14 +117,27 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
         for i, agent, li, link, belief, rid in steps:
             leader = states[li] if li is not None else None
             if link is not None:
-                link.push(t, (k, t, leader))
+                if ran[li]:
+                    link.push(t, (k, t, leader))
                 for seq, stamp, sample in link.pop_ready(t):
                     belief.receive(seq, stamp, sample)
                 leader = belief.estimate(t)
+            elif belief is not None:
+                if ran[li]:
+                    belief.receive(k, t, leader)
+                leader = belief.estimate(t)
             if skip is not None and last_out[i] is not None and skip(k, rid):
-                out[i] = last_out[i]              # missed tick: the torque stays applied
+                ran[i] = False
+                if t - last_run[i] > wd_timeout:  # the axes' watchdog expired: they brake
+                    om_r, om_l = wheel_speeds(states[i].v, states[i].w, params)
+                    out[i] = (watchdog_brake(om_r, wd_brake), watchdog_brake(om_l, wd_brake),
+                              *last_out[i][2:])
+                else:
+                    out[i] = last_out[i]          # missed tick: the torque stays applied
                 all_done &= last_done[i]
                 continue
+            ran[i] = True
+            last_run[i] = t
             cmd = agent.step(t, states[i], leader, obstacles, neighbours[i])
             ref = cmd.ref
             out[i] = (cmd.tau_right, cmd.tau_left, ref.x, ref.y, ref.theta, cmd.s1, cmd.s2)
@@ -143,4 +168,6 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
     fields = {c: cmd_rec[:ticks, :, j] for j, c in enumerate(CMD_FIELDS)}
     fields.update({c: state_rec[:ticks, :, j] for j, c in enumerate(STATE_FIELDS)})
     cols = rows_from_grid(times, ids, fields)
-    return Result(cols=cols, wall_time=wall, sim_time=float(times[-1]), ticks=ticks)
+    return Result(cols=cols, wall_time=wall, sim_time=float(times[-1]), ticks=ticks,
+                  halted={rid: a.halted for rid, a in agents.items() if a.halted},
+                  resumes={rid: a.resumes for rid, a in agents.items()})

@@ -14,7 +14,10 @@ Semantics (a subset of ODrive firmware 0.6 behaviour):
   (clamped to the motor's torque limit);
 * watchdog: no torque command for ``watchdog_timeout`` s while in closed loop -> error
   WATCHDOG_TIMER_EXPIRED, set-point zeroed, state IDLE until ``Clear_Errors`` and a new
-  closed-loop request;
+  closed-loop request; meanwhile the axis brakes its wheel with at most ``brake_torque``
+  (formation.core.dynamics.watchdog_brake, a VESC-style timeout brake; ``brake_torque``
+  0 is ODrive's plain IDLE, the wheel coasts).  A controller that stopped commanding (a
+  frozen or dead process) must not leave a frictionless robot coasting into a wall;
 * ``Estop`` -> error ESTOP_REQUESTED, state IDLE;
 * ``Clear_Errors`` clears the error flags (the state stays IDLE).
 
@@ -26,6 +29,7 @@ from __future__ import annotations
 
 import math
 
+from formation.core.dynamics import watchdog_brake
 from protocol.can_codec import (AXIS_ERROR_ESTOP_REQUESTED as ERROR_ESTOP_REQUESTED,
                                 AXIS_ERROR_NONE as ERROR_NONE,
                                 AXIS_ERROR_WATCHDOG_TIMER_EXPIRED as ERROR_WATCHDOG_TIMER_EXPIRED,
@@ -36,12 +40,15 @@ from protocol.can_codec import (AXIS_ERROR_ESTOP_REQUESTED as ERROR_ESTOP_REQUES
 
 
 class Axis:
-    def __init__(self, node_id: int, side: str, watchdog_timeout: float, torque_limit: float):
+    def __init__(self, node_id: int, side: str, watchdog_timeout: float, torque_limit: float,
+                 brake_torque: float = 0.0):
         self.node_id = node_id
         self.side = side
         self.sign = WHEEL_SIGN[side]
         self.watchdog_timeout = float(watchdog_timeout)
         self.torque_limit = float(torque_limit)
+        self.brake_torque = min(float(brake_torque), self.torque_limit)
+        self.braking = False        # the watchdog expired: brake until closed loop again
         self.state = AXIS_STATE_IDLE
         self.error = ERROR_NONE
         self.control_mode = CONTROL_MODE_VOLTAGE
@@ -60,6 +67,7 @@ class Axis:
                 self.state = AXIS_STATE_CLOSED_LOOP_CONTROL
                 self.setpoint = 0.0
                 self.last_feed = t
+                self.braking = False
             # else: refused, stays as it is (IDLE)
         else:
             self._idle()
@@ -84,6 +92,7 @@ class Axis:
     def _idle(self) -> None:
         self.state = AXIS_STATE_IDLE
         self.setpoint = 0.0
+        self.braking = False
 
     # --- time -----------------------------------------------------------------------
     def check_watchdog(self, t: float) -> bool:
@@ -93,12 +102,18 @@ class Axis:
             self.error |= ERROR_WATCHDOG_TIMER_EXPIRED
             self.watchdog_trips += 1
             self._idle()
+            self.braking = self.brake_torque > 0.0
             return True
         return False
 
     def torque(self) -> float:
         """Axis-side torque applied now (N*m)."""
-        return self.setpoint if self.state == AXIS_STATE_CLOSED_LOOP_CONTROL else 0.0
+        if self.state == AXIS_STATE_CLOSED_LOOP_CONTROL:
+            return self.setpoint
+        if self.braking:            # forward wheel speed is sign * vel (turns/s) * 2 pi
+            return self.sign * watchdog_brake(self.sign * self.vel * 2.0 * math.pi,
+                                              self.brake_torque)
+        return 0.0
 
     def wheel_torque(self) -> float:
         """Forward-positive wheel torque (the left axis is mounted mirrored)."""

@@ -82,13 +82,14 @@ class PlantProcess:
         self.substeps = max(1, int(round(self.T / self.h)))
         self.h = self.T / self.substeps                 # exact grid: T = substeps * h
         wd = scn.plant["watchdog_timeout"]
+        brake = scn.plant["watchdog_brake"]
         lim = self.params.max_wheel_torque
         self.axes: dict[int, Axis] = {}
         self.robot_axes: list[tuple[Axis, Axis]] = []   # (right, left) per robot index
         for rid in self.ids:
             left, right = cc.axis_nodes(rid)
-            a_l = Axis(left, "left", wd, lim)
-            a_r = Axis(right, "right", wd, lim)
+            a_l = Axis(left, "left", wd, lim, brake)
+            a_r = Axis(right, "right", wd, lim, brake)
             self.axes[left], self.axes[right] = a_l, a_r
             self.robot_axes.append((a_r, a_l))
         self.fd_bus = {bus.fileno(): (rid, bus) for rid, bus in buses.items()}
@@ -165,6 +166,10 @@ class PlantProcess:
                 self.handle(rid, msg, now)
 
     # --- physics -----------------------------------------------------------------------
+    @property
+    def braking(self) -> bool:
+        return any(a.braking for a in self.axes.values())
+
     def torques(self) -> np.ndarray:
         return np.array([[ar.wheel_torque(), al.wheel_torque()] for ar, al in self.robot_axes])
 
@@ -203,6 +208,8 @@ class PlantProcess:
             j_now = j_next
             if j_now % self.substeps == 0:
                 self.record(j_now // self.substeps, tau)
+            if self.braking:            # a brake's torque follows the wheel speed
+                tau = self.torques()
         self.j_phys = j_now
         self.t_phys = t0 + j_now * h
 

@@ -46,7 +46,7 @@ MAX_TIME = 1.0e10      # s
 MAX_RADIUS = 1.0e6     # m
 MAX_LOOP_TIME = 1.0e4  # s (jitter, exec time)
 
-MODES = ("arming", "run", "hold", "stopping", "stopped", "done", "fault")
+MODES = ("arming", "run", "hold", "stopping", "stopped", "done", "fault", "overload", "halted")
 
 
 # --- validation helpers (all raise ProtocolError) ---------------------------------------

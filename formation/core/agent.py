@@ -6,20 +6,37 @@ both:     Kanayama (eq. 17-20) -> v_c;  SlidingModeController (eq. 38-44, 55) ->
 
 The simulator and the robot process call the same ``Agent.step``; only what feeds it
 (true state in lock-step, or CAN feedback and Zenoh samples) differs.
+
+Resume after a gap.  A step more than RESUME_TICKS periods after the previous one (the
+process was frozen, the host stalled, the loop skipped many deadlines) is a restart: what
+integrated across the gap is no longer about the present (the reference ran on while the
+robot coasted or braked, the PI surface of eq. (40) summed an error over the whole gap),
+so the reference restarts from the robot's own state and the sliding-mode controller
+from rest, and the step runs with one nominal period.  The robot then rejoins its slot
+or its path from where it stands.
+
+Halt.  The envelope monitor (formation.core.envelope) and the overload monitor
+(formation.core.overload: sustained missed ticks) check every step; on a trip the agent
+brakes to rest (formation.core.safe_stop) for the rest of the run, and ``halted`` says
+why.  ``halt(reason, own)`` does the same on a caller's request.
 """
 from __future__ import annotations
 
 import math
 from typing import NamedTuple
 
+from .envelope import Envelope, role_limits
 from .kanayama import kanayama, tracking_error
+from .overload import OverloadMonitor
 from .params import RobotParams
 from .planner import LeaderPlanner
+from .safe_stop import SafeStop
 from .sliding_mode import SlidingModeController
 from .slot import FollowerPlanner
 
 REST_SPEED = 0.02        # m/s and rad/s below which a robot counts as at rest
 SLOT_TOLERANCE = 0.1     # m, a follower this close to its slot (and at rest) is done
+RESUME_TICKS = 5         # a step this many periods late restarts reference and surface
 
 
 class State(NamedTuple):
@@ -59,7 +76,7 @@ def formation_offsets(scn, robot_id: int) -> list[tuple[float, float]]:
 class Agent:
     def __init__(self, spec, params: RobotParams, control: dict, planner_cfg: dict,
                  follower_cfg: dict, leader_clearance: float = 0.0,
-                 leader_reach: float = 0.0):
+                 leader_reach: float = 0.0, limits: tuple[float, float] | None = None):
         self.id = spec.id
         self.role = spec.role
         self.params = params
@@ -82,7 +99,16 @@ class Agent:
                                          control["k_w"], control["epsilon"],
                                          control["switching"], control["anti_windup"],
                                          nominal_dt=1.0 / control["rate_hz"])
+        self.T = 1.0 / control["rate_hz"]
         self.last_t: float | None = None
+        if limits is None:
+            sec = planner_cfg if spec.role == "leader" else follower_cfg
+            limits = (sec["max_speed"], sec["max_turn_rate"])
+        self.envelope = Envelope(*limits)
+        self.safe_stop = SafeStop(params, control["rate_hz"])
+        self.overload = OverloadMonitor(self.T, cap=RESUME_TICKS)
+        self.halted: str | None = None     # why the agent brakes to rest for good
+        self.resumes = 0                   # steps that restarted after a gap
 
     @classmethod
     def from_scenario(cls, scn, robot_id: int) -> "Agent":
@@ -94,7 +120,24 @@ class Agent:
         reach = max((math.hypot(dx, dy) for dx, dy in offsets), default=0.0)
         return cls(spec, RobotParams.nominal(scn), scn.control, scn.planner, scn.follower,
                    leader_clearance=lateral if spec.role == "leader" else 0.0,
-                   leader_reach=reach)
+                   leader_reach=reach, limits=role_limits(scn, spec.role))
+
+    def resume(self, own: State) -> None:
+        """Restart after a gap: the reference from the robot's own state, the
+        sliding-mode controller from rest (see the module docstring)."""
+        self.planner.reset_to(own)
+        self.smc.reset()
+        self.resumes += 1
+
+    def halt(self, reason: str, own: State) -> None:
+        """Brake to rest for the rest of the run; ``reason`` is reported."""
+        if self.halted is None:
+            self.halted = reason
+            self.safe_stop.start(own.v, own.w)
+
+    def _halt_step(self, own: State, dt: float) -> Command:
+        tr, tl, _ = self.safe_stop.step(own.v, own.w, hold=dt)
+        return Command(tr, tl, State(own.x, own.y, own.theta, 0.0, 0.0), 0.0, 0.0, False)
 
     def step(self, t: float, own: State, leader: State | None = None,
              obstacles=None, neighbours=None) -> Command:
@@ -102,6 +145,16 @@ class Agent:
         brings its reference to a controlled stop and rejoins once a leader is given."""
         dt = 0.0 if self.last_t is None else max(0.0, t - self.last_t)
         self.last_t = t
+        if self.halted is None:
+            why = self.overload.step(t, dt)
+            if why is not None:
+                self.halt(why, own)
+        if self.halted is not None:
+            return self._halt_step(own, dt)
+        late = None
+        if dt > RESUME_TICKS * self.T:
+            self.resume(own)
+            dt, late = self.T, dt
         x, y, th, v, w = own
         planner = self.planner
         if self.role == "leader":
@@ -118,8 +171,13 @@ class Agent:
                 done = (abs(v) < REST_SPEED and abs(w) < REST_SPEED
                         and abs(leader.v) < REST_SPEED
                         and math.hypot(x - sx, y - sy) <= SLOT_TOLERANCE)
+        ref = State(xr, yr, thr, vr, wr)
+        why = self.envelope.check(own, ref)
+        if why is not None:
+            self.halt(why, own)
+            return self._halt_step(own, dt)
         k1, k2, k3 = self.gains
         e1, e2, e3 = tracking_error(xr, yr, thr, x, y, th)                 # (17)
         v_c, w_c = kanayama(e1, e2, e3, vr, wr, k1, k2, k3)                # (20)
-        tau_r, tau_l, s1, s2 = self.smc.step(v_c, w_c, v, w, dt)          # (55)
-        return Command(tau_r, tau_l, State(xr, yr, thr, vr, wr), s1, s2, done)
+        tau_r, tau_l, s1, s2 = self.smc.step(v_c, w_c, v, w, dt, late)    # (55)
+        return Command(tau_r, tau_l, ref, s1, s2, done)

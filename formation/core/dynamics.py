@@ -38,6 +38,17 @@ def body_velocity(omega_right, omega_left, p: RobotParams):
     return r * (omega_right + omega_left) / 2.0, r * (omega_right - omega_left) / (2.0 * big_r)
 
 
+BRAKE_FULL_SPEED = 5.0   # rad/s of wheel speed from which the watchdog brake is at full torque
+
+
+def watchdog_brake(omega: float, brake_torque: float) -> float:
+    """Forward-positive wheel torque of an axis whose watchdog expired (no torque command
+    for its timeout): it brakes its own wheel, at most ``brake_torque``, proportionally
+    below BRAKE_FULL_SPEED so it never reverses (a VESC-style timeout brake; 0 = idle,
+    the wheel coasts as with ODrive's plain IDLE)."""
+    return -brake_torque * max(-1.0, min(1.0, omega / BRAKE_FULL_SPEED))
+
+
 SCALAR_MAX_ROBOTS = 8   # up to this many robots the plant integrates in plain Python
 
 

@@ -54,6 +54,15 @@ class LeaderPlanner:
         self.stalled_time = 0.0
         self.arrived = False
 
+    def reset_to(self, own) -> None:
+        """The reference restarts at the robot's own state (Agent.resume), its speeds
+        within the reference limits (the reference never reverses)."""
+        c = self.cfg
+        self.x, self.y, self.theta = float(own.x), float(own.y), float(own.theta)
+        self.v = min(c["max_speed"], max(0.0, float(own.v)))
+        self.w = min(c["max_turn_rate"], max(-c["max_turn_rate"], float(own.w)))
+        self.stalled_time = 0.0
+
     def field(self, obstacles) -> tuple[float, float]:
         """Desired Cartesian velocity u (m/s) at the reference position (eq. 9 + vortex).
 

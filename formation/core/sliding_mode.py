@@ -54,8 +54,11 @@ class SlidingModeController:
         self.int_w = 0.0
         self.prev_vc: tuple[float, float] | None = None
 
-    def step(self, v_c: float, w_c: float, v: float, w: float, dt: float):
-        """One control tick: returns (tau_right, tau_left, s1, s2)."""
+    def step(self, v_c: float, w_c: float, v: float, w: float, dt: float,
+             late: float | None = None):
+        """One control tick: returns (tau_right, tau_left, s1, s2).  ``late``: the time
+        since the previous tick when it differs from ``dt`` (a tick after a resume
+        integrates one period but follows a gap): it sets the skipped-tick scaling."""
         if self.prev_vc is None or dt <= 0.0:
             dv_c = dw_c = 0.0                       # v_c' by backward difference (eq. 42)
         else:
@@ -67,8 +70,9 @@ class SlidingModeController:
         b, eps, switch = self.beta, self.eps, self.switch
         s1, s2 = e1 + b * iv, e2 + b * iw           # (40)
         T0 = self.nominal_dt
-        if T0 is not None and dt > 1.25 * T0:       # ticks were skipped (see above)
-            f = T0 / dt
+        gap = dt if late is None else late
+        if T0 is not None and gap > 1.25 * T0:      # ticks were skipped (see above)
+            f = T0 / gap
             a1 = dv_c + f * (b * e1 + self.k_v * switch(s1, eps))
             a2 = dw_c + f * (b * e2 + self.k_w * switch(s2, eps))
         else:

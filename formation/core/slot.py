@@ -173,6 +173,13 @@ class FollowerPlanner:
         self._near = near
         return ux, uy
 
+    def reset_to(self, own) -> None:
+        """The reference restarts at the robot's own state (Agent.resume), its speeds
+        within the reference limits (the reference never reverses)."""
+        self.x, self.y, self.theta = float(own.x), float(own.y), float(own.theta)
+        self.v = min(self.max_speed, max(0.0, float(own.v)))
+        self.w = min(self.max_turn_rate, max(-self.max_turn_rate, float(own.w)))
+
     def hold(self, dt: float):
         """No usable leader pose: decelerate the reference to a controlled stop."""
         return self._advance(0.0, 0.0, dt)

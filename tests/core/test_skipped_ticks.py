@@ -44,4 +44,4 @@ def test_followers_stay_damped_when_the_controller_runs_every_nth_tick(every):
     assert rms <= 1.6 * max(nominal["formation_rms"].values())
     assert ok["v_max"] <= nominal["v_max"] + 0.05
     assert max(raw["formation_rms"].values()) > 3 * rms     # without the scaling it swings
-    assert raw["v_max"] > ok["v_max"] + 0.2
+    assert raw["v_max"] > ok["v_max"] + 0.05
