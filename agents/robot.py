@@ -106,6 +106,7 @@ class Robot:
 
         # --- CAN feedback (written by drain_can) ---
         self.hb: dict[int, tuple[int, int, float]] = {}          # node -> (error, state, t)
+        self.axis_ok: dict[int, bool] = {}      # node -> its last heartbeat: closed loop, no error
         self.pending: dict[int, tuple[float, float]] = {}        # node -> (pos, vel) this burst
         self.sample = None             # (right (pos, vel), left (pos, vel), fix, counter)
         self.sample_new = False
@@ -252,7 +253,9 @@ class Robot:
             if name == cc.NAME_ENCODER_ESTIMATES:
                 self.pending[node] = (sig["pos_estimate"], sig["vel_estimate"])
             elif name == cc.NAME_HEARTBEAT:
-                self.hb[node] = (int(sig["axis_error"]), int(sig["axis_state"]), now)
+                err, state = int(sig["axis_error"]), int(sig["axis_state"])
+                self.hb[node] = (err, state, now)
+                self.axis_ok[node] = err == 0 and state == cc.AXIS_STATE_CLOSED_LOOP_CONTROL
 
     def send_many(self, msgs) -> None:
         try:
@@ -534,6 +537,10 @@ class Robot:
             if self.ticks_without_fix >= POSE_TIMEOUT_TICKS and \
                     self.pose_rx.check(now) is E2EStatus.TIMEOUT:
                 hold = self.hold_reason(now)
+            elif not all(self.axis_ok.get(n, False) for n in self.nodes):
+                # the axes do not apply our torques (tripped, re-arming): stepping the
+                # controller on would wind up its surface against a robot that brakes
+                hold = "axes not armed"
             leader = None
             leader_why = ""
             lp = None

@@ -233,6 +233,27 @@ class Stack:
         return json.loads((self.out / f"timing-{name}.json").read_text())
 
 
+def braked(scn, state: np.ndarray, tau: np.ndarray, i: int) -> np.ndarray:
+    """(T,) True at the ticks where robot i's applied torques were its axes' watchdog
+    brake (formation.core.dynamics.watchdog_brake): opposing each wheel's motion, no more
+    than the law gives for the wheel speed the tick began with, no less than for the one
+    it ended with (the plant re-evaluates the brake within a tick)."""
+    from formation.core.dynamics import watchdog_brake, wheel_speeds
+    from formation.core.params import RobotParams
+    p = RobotParams.true(scn)
+    b = scn.plant["watchdog_brake"]
+    law = np.vectorize(lambda om: watchdog_brake(om, b))
+    om0 = np.stack(wheel_speeds(state[:-1, i, 3], state[:-1, i, 4], p), 1)     # (T-1, 2)
+    om1 = np.stack(wheel_speeds(state[1:, i, 3], state[1:, i, 4], p), 1)
+    hi, lo = np.abs(law(om0)), np.abs(law(om1))
+    tk = tau[1:, i]
+    ok = ((np.abs(tk) <= np.maximum(hi, lo) + 1e-9) & (np.abs(tk) >= np.minimum(hi, lo) - 1e-9)
+          & (tk * om0 <= 1e-12))
+    out = np.zeros(len(state), dtype=bool)
+    out[1:] = np.all(ok, axis=1)
+    return out
+
+
 def safety(scn, state: np.ndarray) -> dict:
     """Collisions and clearances over a (T, N, 5) truth record (static obstacles)."""
     body = scn.robot["body_radius"]

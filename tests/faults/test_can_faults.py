@@ -5,7 +5,7 @@ rates below are ridden through without a stop."""
 import numpy as np
 import pytest
 
-from fault_helpers import SPEED, first_time, formation_error, safety
+from fault_helpers import SPEED, braked, first_time, formation_error, safety
 
 pytestmark = pytest.mark.slow
 REST = 0.02
@@ -148,10 +148,10 @@ probability = 0.5
 
 def test_silent_commands_trip_the_watchdog_then_the_robot_rearms_and_rejoins(stack):
     """Robot 2's transmitter goes silent (tx): no torque reaches its axes, so the plant's
-    watchdog zeroes them within its timeout; the robot still hears the tripped heartbeats,
-    and once its frames get through again it re-arms the axes and is in its slot.  (On the
-    straight run at 3-4 s the unpowered robot coasts at its speed - the plant has no
-    friction - so the slot error stays small; what is asserted is the torque path.)"""
+    watchdog expires within its timeout and they brake the wheels; the robot hears the
+    tripped heartbeats and holds (its commands are not applied: stepping the controller
+    on would wind it up), and once its frames get through again it re-arms the axes and
+    is back in its slot inside its speed limit."""
     f_start, silent_for = 3.0, 1.0
     s = stack(f"""
 [[can_faults]]
@@ -170,21 +170,23 @@ duration = {silent_for}
     t, state, tau, ids = s.plant_record()
     i = ids.index(2)
     wd = s.scn.plant["watchdog_timeout"]
-    zero = np.all(tau[:, i] == 0.0, axis=1)
-    t_zero = first_time(t, zero, f_start)
-    t_torque = first_time(t, ~zero, f_end)            # torque applied again: re-armed
+    brake = braked(s.scn, state, tau, i)
+    t_zero = first_time(t, brake, f_start)
+    t_torque = first_time(t, ~brake, f_end)           # commanded torque again: re-armed
     fe = formation_error(s.scn, state, ids)
     gap = float(np.max(fe[2][(t >= f_start) & (t < f_end + 0.5)]))
     rejoin = first_time(t, fe[2] < 0.1, t_torque)
     sf = safety(s.scn, state)
     tp = s.timing("plant")
     c = {k: v for k, v in last.counters.items() if k.startswith(("can_fault", "watchdog", "hold"))}
-    print(f"\nrobot 2 tx silent {silent_for} s: plant torque zero {t_zero - f_start:.3f} s after the "
+    v_max = float(np.abs(state[:, i, 3]).max())
+    print(f"\nrobot 2 tx silent {silent_for} s: axes braking {t_zero - f_start:.3f} s after the "
           f"start (watchdog {wd} s), applied again {t_torque - f_end:.3f} s after the end, slot error "
           f"up to {gap:.2f} m, in slot {rejoin - t_torque:.2f} s after; plant watchdog trips "
-          f"{tp['counters']['watchdog_trips']}; {c}; {sf}")
+          f"{tp['counters']['watchdog_trips']}; v max {v_max:.2f} m/s; {c}; {sf}")
     assert t_zero - f_start <= wd + 2 * s.T
-    assert np.all(zero[(t > f_start + wd + 2 * s.T) & (t < f_end)])    # zero while silent
+    assert np.all(brake[(t > f_start + wd + 2 * s.T) & (t < f_end)])   # braking while silent
+    assert v_max <= 1.1 * s.scn.follower["max_speed"]
     assert tp["counters"]["watchdog_trips"] >= 2
     assert c["can_fault_tx_silent"] > 0 and c["watchdog_rearms"] >= 1
     assert t_torque - f_end <= 0.3                    # the next heartbeat (10 Hz) + arming

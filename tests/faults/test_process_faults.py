@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from fault_helpers import (SPEED, first_time, formation_error, safety,
+from fault_helpers import (SPEED, braked, first_time, formation_error, safety,
                            settled_time)
 from protocol import can_codec as cc
 from protocol.zenoh_config import LEASE_MS
@@ -90,7 +90,7 @@ def test_leader_frozen_followers_stop_and_rejoin(stack):
     assert sf["collisions"] == 0
 
 
-def test_follower_frozen_watchdog_zeroes_its_torque_then_it_rearms(stack):
+def test_follower_frozen_watchdog_brakes_it_then_it_rearms(stack):
     from agents.runtime import open_can
     s = stack()
     s.start(run_until=EARLY_T)
@@ -133,22 +133,25 @@ def test_follower_frozen_watchdog_zeroes_its_torque_then_it_rearms(stack):
     i = ids.index(2)
     wd = s.scn.plant["watchdog_timeout"]
     t_last = s.scn_time(last_torque) if last_torque is not None else t_freeze
-    zero = np.all(tau[:, i] == 0.0, axis=1)
-    t_zero = first_time(t, zero, t_last)                 # first tick the plant applies zero
+    brake = braked(s.scn, state, tau, i)
+    t_zero = first_time(t, brake, t_last)                # first tick the axes brake on their own
     frozen = (t > t_last + wd + 2 * s.T) & (t < t_cont)
+    rest = first_time(t, _at_rest(state, i), t_zero)
     fe = formation_error(s.scn, state, ids)
     rejoin = first_time(t, fe[2] < 0.1, t_cont)
     gap = float(fe[2][np.searchsorted(t, t_cont)])
     sf = safety(s.scn, state)
     tp = s.timing("plant")
-    print(f"\nfollower SIGSTOP: last torque frame {t_last - t_freeze:+.3f} s from SIGSTOP, plant torque "
-          f"zero {t_zero - t_last:.3f} s after it (watchdog {wd} s), trip seen on CAN "
+    print(f"\nfollower SIGSTOP: last torque frame {t_last - t_freeze:+.3f} s from SIGSTOP, axes "
+          f"braking {t_zero - t_last:.3f} s after it (watchdog {wd} s), at rest {_s(rest, t_zero)} s "
+          f"after that, trip seen on CAN "
           f"{tripped - (last_torque or sent):.3f} s wall after it; after SIGCONT running again in "
           f"{back:.2f} s wall, slot error then {gap:.2f} m, in slot (< 0.1 m) {_s(rejoin, t_cont)} s after; "
           f"plant watchdog trips "
           f"{tp['counters']['watchdog_trips']}; {sf}")
     assert t_zero - t_last <= wd + 2 * s.T                # within the watchdog timeout (+ tick)
-    assert np.all(zero[frozen])                           # and stays zero while frozen
+    assert np.all(brake[frozen])                          # and brake while it is frozen
+    assert rest is not None and rest - t_zero <= 0.5      # from ~0.3 m/s (5 m/s^2 at full)
     assert tp["counters"]["watchdog_trips"] >= 2          # both axes
     assert gap > 0.1
     assert rejoin is not None and rejoin - t_cont <= 8.0
@@ -284,3 +287,45 @@ def test_leader_killed_and_restarted_plans_on_and_the_followers_rejoin(stack):
     assert all(b <= 3.0 for b in back.values()), back
     assert all(r is not None and r - t_ready <= 8.0 for r in rejoin.values()), rejoin
     assert sf["collisions"] == 0
+
+
+@pytest.mark.parametrize("rid,freeze", [(2, 2.0), (3, 5.0), (1, 3.0)])
+def test_a_long_freeze_resumes_inside_the_limits_and_back_in_slot(stack, rid, freeze):
+    """SIGSTOP beyond the Zenoh lease and the axis watchdog, then SIGCONT: the loop wakes
+    hundreds of periods late.  Before the resume rule, follower 2 frozen 2 s drove on at
+    saturated torque (26 m/s by t = 100 s) while its mode said run."""
+    from formation.core.envelope import MARGIN, role_limits
+    s = stack(duration=40.0)
+    s.start(run_until=FAULT_T)
+    sent = s.signal(rid, signal.SIGSTOP)
+    try:
+        s.wait_status(next(r for r in s.ids if r != rid),
+                      lambda st: True, timeout=freeze / SPEED + 5, after=sent + freeze / SPEED)
+    finally:
+        cont = s.signal(rid, signal.SIGCONT)
+    t_cont = s.scn_time(cont)
+    s.wait_time(t_cont + 10.0, timeout=10.0 / SPEED + 15)
+    st = s.latest_status(rid)
+    rcs = s.stop()
+    assert set(rcs.values()) == {0}, rcs
+    t, state, tau, ids = s.plant_record()
+    sf = safety(s.scn, state)
+    fe = formation_error(s.scn, state, ids)
+    worst = {}
+    for r in s.scn.robots:
+        v_lim, w_lim = role_limits(s.scn, r.role)
+        i = ids.index(r.id)
+        worst[r.id] = (float(np.abs(state[:, i, 3]).max() / v_lim),
+                       float(np.abs(state[:, i, 4]).max() / w_lim))
+    back = {f: first_time(t, e < 0.1, t_cont) for f, e in fe.items()}
+    restarts = st.counters.get("resumes", 0) + st.counters.get("reseeds", 0)
+    print(f"\nrobot {rid} SIGSTOP {freeze} s: worst |v|, |w| against the limits "
+          f"{ {k: (round(a, 2), round(b, 2)) for k, (a, b) in worst.items()} }; followers in slot "
+          f"{ {f: _s(b, t_cont) for f, b in back.items()} } s after SIGCONT; core restarts "
+          f"{restarts} (resumes {st.counters.get('resumes')}), mode {st.mode}; {sf}")
+    assert sf["collisions"] == 0
+    for a, b in worst.values():
+        assert a <= 1 + MARGIN and b <= 1 + MARGIN, worst
+    for f, b in back.items():
+        assert b is not None and b - t_cont <= 10.0, back
+    assert restarts >= 1 and st.mode in ("run", "done"), (st.mode, st.reason)
