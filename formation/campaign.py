@@ -223,7 +223,8 @@ def run_launch(path: str, plan: dict, out: Path, duration: float | None, speed: 
                 for _ in range(plan["hogs"])]
     t0 = time.monotonic()
     try:
-        rc = subprocess.call([sys.executable, "-m", "formation.cli", "launch", str(scn_path),
+        exe = Path(sys.executable).with_name("formation")
+        rc = subprocess.call([str(exe), "launch", str(scn_path),
                               "--out", str(out), "--speed", repr(speed), "--quiet", "--no-figures"],
                              stdout=subprocess.DEVNULL, stderr=open(out / "launch.log", "wb"))
     finally:
@@ -276,12 +277,19 @@ def run(args) -> int:
     plans = [draw(scn, args.seed, i, classes) for i in runs]
     results = []
     t0 = time.monotonic()
+    tty = sys.stderr.isatty()
+    shown = [0.0]
 
     def progress(r):
         results.append(r)
         bad = sum(not x["ok"] for x in results)
-        print(f"\r  campaign {len(results)}/{len(plans)} runs, {bad} failed, "
-              f"{time.monotonic() - t0:.0f} s", end="", file=sys.stderr, flush=True)
+        line = (f"campaign {len(results)}/{len(plans)} runs, {bad} failed, "
+                f"{time.monotonic() - t0:.0f} s")
+        if tty:
+            print("\r  " + line, end="", file=sys.stderr, flush=True)
+        elif time.monotonic() - shown[0] > 10.0 or len(results) == len(plans):
+            shown[0] = time.monotonic()
+            print("  " + line, file=sys.stderr, flush=True)
 
     if args.launch:
         for plan in plans:
@@ -291,7 +299,8 @@ def run(args) -> int:
         with ProcessPoolExecutor(max_workers=args.workers) as ex:
             for r in ex.map(run_sim, [(args.scenario, p) for p in plans]):
                 progress(r)
-    print(file=sys.stderr)
+    if tty:
+        print(file=sys.stderr)
     results.sort(key=lambda r: r["plan"]["run"])
     (out / "campaign.json").write_text(json.dumps(
         {"scenario": scn.name, "seed": args.seed, "launch": args.launch, "runs": results},

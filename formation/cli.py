@@ -105,4 +105,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run the imported module's main, so that UsageError raised by a subcommand (which
+    # imports formation.cli) is the class main catches, not __main__'s copy of it
+    from formation.cli import main as _main
+    sys.exit(_main())
