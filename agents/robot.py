@@ -586,7 +586,11 @@ class Robot:
                     self.held = False
                     if self.held_rest:        # braked to rest (it may have moved unseen, e.g.
                         # coasted while the plant was down): the core starts from here at rest
+                        old = self.agent
                         self.agent = faults.agent_at(self.scn, self.rid, (own.x, own.y, own.theta))
+                        self.agent.resumes = old.resumes
+                        if old.halted is not None:    # a halt is for the rest of the run
+                            self.agent.halt(old.halted, own)
                         self.counters["reseeds"] = self.counters.get("reseeds", 0) + 1
                     else:                     # the reference and the surface restart from
                         self.agent.resume(own)    # where the brake left the robot

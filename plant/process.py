@@ -186,17 +186,29 @@ class PlantProcess:
             return
         self.integrate_steps((tick_index - self.tick_base) * self.substeps)
 
+    def watchdog_step(self) -> int | None:
+        """The physics step (after t0) at which the first armed axis's watchdog expires."""
+        due = [a.last_feed + a.watchdog_timeout for a in self.axes.values() if a.armed]
+        if not due:
+            return None
+        return max(self.j_phys + 1, math.floor((min(due) - self.t0) / self.h + 1e-9) + 1)
+
     def integrate_steps(self, j_end: int) -> None:
         """Advance over whole physics steps up to step ``j_end`` after t0, stopping at each
-        control tick to record the truth."""
+        control tick to record the truth, and at each watchdog expiry on the way: a plant
+        process that woke up late (starved of CPU) must not apply a stale torque past the
+        time the axis would have stopped applying it."""
         h, t0 = self.h, self.t0
         j_now = self.j_phys
         if j_end <= j_now:
             return
         tau = self.torques()
         p = self.plant
+        j_wd = self.watchdog_step()
         while j_now < j_end:
             j_next = min(j_end, (j_now // self.substeps + 1) * self.substeps)
+            if j_wd is not None and j_now < j_wd < j_next:
+                j_next = j_wd
             steps = j_next - j_now
             if p.disturbance.amplitude == 0.0:
                 p.step(tau, steps * h, j_now * h)
@@ -208,7 +220,14 @@ class PlantProcess:
             j_now = j_next
             if j_now % self.substeps == 0:
                 self.record(j_now // self.substeps, tau)
-            if self.braking:            # a brake's torque follows the wheel speed
+            if j_wd is not None and j_now >= j_wd:
+                for ax in self.axes.values():
+                    if ax.check_watchdog(t0 + j_now * h):
+                        self.counters["watchdog_trips"] += 1
+                self.j_phys = j_now
+                j_wd = self.watchdog_step()
+                tau = self.torques()
+            elif self.braking:          # a brake's torque follows the wheel speed
                 tau = self.torques()
         self.j_phys = j_now
         self.t_phys = t0 + j_now * h
