@@ -16,11 +16,18 @@ every 4th to 0.155 m.  So for dt > 1.25 ``nominal_dt`` the feedback part
 (beta e_c + k sat) is scaled by nominal_dt / dt, the same correction per tick as at the
 nominal rate: 0.018 m at every 2nd tick, 0.023 m at every 4th
 (``python -m benchmarks.skipped_ticks``).  At the nominal rate nothing changes.
+
+The hold that matters is the *next* one, which is unknown; the scaling uses the longest
+recent gap (``slow``: the gap of this tick, or the previous ``slow`` decaying toward the
+period by SLOW_DECAY a tick, ~0.2 s), so a loop that misses ticks at random is damped
+for the long holds it keeps meeting, not only after them.
 """
 from __future__ import annotations
 
 from .dynamics import input_matrix_inverse
 from .params import RobotParams
+
+SLOW_DECAY = 0.9         # per tick: how fast the remembered longest gap returns to T
 
 
 def sat(s: float, eps: float) -> float:
@@ -53,6 +60,7 @@ class SlidingModeController:
         self.int_v = 0.0
         self.int_w = 0.0
         self.prev_vc: tuple[float, float] | None = None
+        self.slow = self.nominal_dt or 0.0        # longest recent gap (see the docstring)
 
     def step(self, v_c: float, w_c: float, v: float, w: float, dt: float,
              late: float | None = None):
@@ -71,6 +79,8 @@ class SlidingModeController:
         s1, s2 = e1 + b * iv, e2 + b * iw           # (40)
         T0 = self.nominal_dt
         gap = dt if late is None else late
+        if T0 is not None:
+            gap = self.slow = max(gap, T0 + (self.slow - T0) * SLOW_DECAY)
         if T0 is not None and gap > 1.25 * T0:      # ticks were skipped (see above)
             f = T0 / gap
             a1 = dv_c + f * (b * e1 + self.k_v * switch(s1, eps))
