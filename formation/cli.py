@@ -80,7 +80,7 @@ _EXTRA_COMMANDS: list = []
 
 def _register_optional() -> None:
     for mod in ("formation.sweep", "formation.campaign", "formation.launch", "agents.robot",
-                "plant.process"):
+                "plant.process", "formation.animate"):
         try:
             module = __import__(mod, fromlist=["register_cli"])
         except ImportError:
