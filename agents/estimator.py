@@ -17,11 +17,12 @@ complementary filter; ``alpha = 1, deadband = 0`` uses the raw fix.
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 
 from formation.core.agent import State
-from formation.core.leader_estimate import predict
+from formation.core.leader_estimate import ACCEPTED, PoseGate, PoseLimits, predict
 
 
 def wrap(a: float) -> float:
@@ -114,3 +115,45 @@ def neighbour_positions(poses, now: float, horizon: float = NEIGHBOUR_HORIZON):
         q = predict(State(p.x, p.y, p.theta, p.v, p.w), min(max(now - p.stamp, 0.0), horizon))
         out[i] = q.x, q.y
     return out
+
+
+class NeighbourTable(dict):
+    """Robot id -> its newest *plausible* Pose, for the safety filter (neighbour_positions).
+
+    Every robot's stream goes through its own :class:`formation.core.leader_estimate.PoseGate`
+    (the leader estimate's checks: the robot's role limits, stamps in clock seconds against
+    the receiver's clock, seq within the control rate, the same resync rule), so a forged
+    pose of any robot cannot teleport it here (issue 13).  ``offer`` runs on the Zenoh
+    callback threads; the loop reads the dict."""
+
+    def __init__(self, scn=None):
+        super().__init__()
+        self.scn = scn
+        self.gates: dict[int, PoseGate] = {}
+        self.resyncs = 0
+        self.lock = threading.Lock()
+
+    def gate(self, robot_id: int) -> PoseGate:
+        g = self.gates.get(robot_id)
+        if g is None:
+            limits = PoseLimits.for_robot(self.scn, robot_id) if self.scn is not None else None
+            g = self.gates[robot_id] = PoseGate(limits)
+        return g
+
+    def offer(self, pose, now: float, rejects=None) -> bool:
+        """One pose received at clock time ``now``; True if it is now the robot's entry.
+        A rejected one is counted and logged once per kind through ``rejects``
+        (agents.faults.Rejects, ``rej_neighbour_pose_<kind>``)."""
+        with self.lock:
+            g = self.gate(pose.robot_id)
+            kind = g.offer(pose.seq, pose.stamp, State(*pose.state), now)
+            if kind in ACCEPTED:
+                self[pose.robot_id] = pose
+                if kind == "resync":
+                    self.resyncs += 1
+            detail = g.detail
+        if kind == "resync" and rejects is not None:
+            rejects.event("neighbour_pose", "resync", f"robot {pose.robot_id}: {detail}")
+        elif kind not in ACCEPTED and rejects is not None:
+            rejects.reject("neighbour_pose", kind, f"robot {pose.robot_id}: {detail}")
+        return kind in ACCEPTED

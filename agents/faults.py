@@ -3,8 +3,12 @@
 * :class:`LeaderLink`: the leader's Zenoh poses through the scenario's impaired
   ``[link]`` (formation.core.link.Link, seeded ``scn.seed * 1009 + robot id`` as in
   formation/sim.py), into the core's :class:`LeaderEstimate` (seq ordering, prediction to
-  "now", staleness stop).  Poses are offered from the Zenoh callback thread and moved
-  through the link by the loop at each tick (push with the receive time, pop_ready).
+  "now", staleness stop) and its plausibility gate (formation.core.leader_estimate
+  PoseGate, issue 13: a pose the leader cannot have reached, a stamp in the future, a
+  seq jump beyond the stream's rate are rejected; a silent accepted stream resyncs).
+  Poses are offered from the Zenoh callback thread and moved through the link by the
+  loop at each tick (push with the receive time, pop_ready); every rejected kind is
+  logged once through :class:`Rejects` (``rej_leader_pose_<kind>``), a resync once.
 * :class:`Rejects`: rejected input (garbage on a Zenoh key, wrong schema version, NaN/inf,
   CAN frames with a wrong DLC or unknown id, ...) counted per source and kind, one log
   line per kind, never an exception.
@@ -24,17 +28,23 @@ import sys
 import threading
 
 from formation.core.agent import Agent, State
-from formation.core.leader_estimate import LeaderEstimate
+from formation.core.leader_estimate import ACCEPTED, LeaderEstimate, PoseLimits
 from formation.core.link import Link, LinkSpec, link_seed  # noqa: F401 (re-exported)
 from formation.core.safe_stop import SafeStop, VelocityPredictor  # noqa: F401 (re-exported)
 
 
 
 class LeaderLink:
-    def __init__(self, scn, robot_id: int, staleness_limit: float, prediction: bool):
+    def __init__(self, scn, robot_id: int, staleness_limit: float, prediction: bool,
+                 rejects: "Rejects | None" = None):
         spec = LinkSpec.from_scenario(scn, robot_id)
         self.link = None if spec.ideal else Link(spec, seed=link_seed(scn, robot_id))
-        self.belief = LeaderEstimate(staleness_limit, prediction)
+        leader = scn.robot_by_id(robot_id).leader
+        # the leader's role limits and the control rate (its seq is its tick index)
+        self.belief = LeaderEstimate(staleness_limit, prediction,
+                                     PoseLimits.for_robot(scn, leader))
+        self.own_rejects = rejects is None      # else the robot reports the shared counts
+        self.rejects = rejects if rejects is not None else Rejects(f"robot{robot_id}")
         self.inbox: collections.deque = collections.deque()    # (rx time, pose), any thread
         self.newest = None            # newest pose delivered to the estimate (after the link)
         self.delivered = 0
@@ -57,15 +67,25 @@ class LeaderLink:
                 self.link.push(rx_t - t0, pose)
         if self.link is not None:
             got.extend(self.link.pop_ready(now - t0))
+        belief = self.belief
         for p in got:
             kl = math.floor((p.stamp - t0) / T + 1e-9)
-            if self.belief.receive(p.seq, kl * T, State(*p.state)):
+            kind = belief.offer(p.seq, kl * T, State(*p.state), now - t0)
+            if kind in ACCEPTED:
                 self.newest = p
+                if kind == "resync":
+                    self.rejects.event("leader_pose", "resync", belief.detail)
+            else:
+                self.rejects.reject("leader_pose", kind, f"robot {p.robot_id}: {belief.detail}")
         self.delivered += len(got)
         return got
 
     def counters(self) -> dict[str, int]:
         c = {f"leader_{k}": v for k, v in self.belief.counters.items()}
+        # the largest share of the plausible reach a genuine (accepted) pose used, in %
+        c["leader_reach_max_pct"] = int(round(100 * self.belief.worst_reach))
+        if self.own_rejects:
+            c.update(self.rejects.snapshot())
         if self.link is not None:
             c.update(link_sent=self.link.sent, link_dropped=self.link.dropped,
                      link_duplicated=self.link.duplicated)
@@ -79,6 +99,7 @@ class Rejects:
         self.prog = prog
         self.stream = stream
         self.counts: dict[str, int] = {}
+        self.logged: set[str] = set()
         self.lock = threading.Lock()
 
     def reject(self, source: str, kind: str, detail: str = "") -> None:
@@ -90,6 +111,20 @@ class Rejects:
             try:
                 print(f"{self.prog}: rejected {source} input ({kind}): {detail[:160]} "
                       "(counted; logged once per kind)", file=self.stream or sys.stderr, flush=True)
+            except Exception:
+                pass
+
+    def event(self, source: str, kind: str, detail: str = "") -> None:
+        """Log a notable (not rejected) event once per (source, kind); not counted here
+        (the component that had it counts it)."""
+        key = f"evt_{source}_{kind}"
+        with self.lock:
+            first = key not in self.logged
+            self.logged.add(key)
+        if first:
+            try:
+                print(f"{self.prog}: {source} {kind}: {detail[:200]} (logged once per kind)",
+                      file=self.stream or sys.stderr, flush=True)
             except Exception:
                 pass
 

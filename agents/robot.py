@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from agents import faults, runtime
-from agents.estimator import neighbour_positions, quantised_filter
+from agents.estimator import NeighbourTable, neighbour_positions, quantised_filter
 from agents.loop import FixedRateLoop
 from formation.core.agent import Agent, State
 from formation.core.dynamics import body_velocity
@@ -121,16 +121,18 @@ class Robot:
                          "stale_encoder_ticks": 0, "old_bursts": 0}
 
         # --- Zenoh ---
-        self.poses: dict[int, Pose] = {}
+        # newest plausible pose per robot (each stream through the core's PoseGate: a
+        # forged pose must not teleport a robot in the safety filter's view, issue 13)
+        self.poses: NeighbourTable = NeighbourTable(scn)
         self.world: Obstacles | None = None
         self.t0: float | None = None
         self.pub_pose = session.declare_publisher(keys.pose_key(team, robot_id))
         self.pub_status = session.declare_publisher(keys.status_key(team, robot_id))
         # leader poses through the scenario's impaired [link] into the core's estimate
-        self.leader_link = faults.LeaderLink(scn, robot_id, scn.follower["staleness_limit"],
-                                             scn.follower["prediction"])
-        self.belief: LeaderEstimate = self.leader_link.belief
         self.rejects = faults.Rejects(f"robot{robot_id}")
+        self.leader_link = faults.LeaderLink(scn, robot_id, scn.follower["staleness_limit"],
+                                             scn.follower["prediction"], rejects=self.rejects)
+        self.belief: LeaderEstimate = self.leader_link.belief
         self.safe_stop = faults.SafeStop(self.params, self.rate)
         self.vel_pred = faults.VelocityPredictor(self.params, self.rate)
         self.held = False                 # the last tick was a feedback hold (safe stop)
@@ -187,11 +189,12 @@ class Robot:
             self.rejects.reject("pose", e.kind, str(e))
             return
         if p.robot_id != self.rid:
-            self.poses[p.robot_id] = p
+            now = self.clock.now()
+            fresh = self.poses.offer(p, now, self.rejects)
             if p.robot_id == self.leader_id:
-                now = self.clock.now()
+                # every leader pose goes to the link; the core's leader estimate gates it
                 self.leader_link.offer(p, now)
-                if self.loop is not None:
+                if fresh and self.loop is not None:
                     self.leader_rx_ages.append(self.clock.to_wall(now - p.stamp))
                     self.leader_rx.append((p.seq, now))
 
@@ -374,6 +377,8 @@ class Robot:
         c["resumes"] = self.agent.resumes
         c.update(self.rejects.snapshot())
         c.update(self.leader_link.counters())
+        if self.poses.resyncs:
+            c["neighbour_resync"] = self.poses.resyncs
         if isinstance(self.bus, FaultBus):
             c.update({f"can_fault_{k}": v for k, v in self.bus.counts.items()})
         return c

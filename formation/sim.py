@@ -24,7 +24,7 @@ import numpy as np
 
 from .core.agent import Agent, State
 from .core.dynamics import Plant, watchdog_brake, wheel_speeds
-from .core.leader_estimate import LeaderEstimate
+from .core.leader_estimate import LeaderEstimate, PoseLimits
 from .core.link import Link, LinkSpec, link_seed
 from .core.slot import SENSE_RANGE
 from .core.world import Obstacles, obstacle_rows
@@ -92,7 +92,8 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
                 links[r.id] = Link(spec, seed=link_seed(scn, r.id))
             if not spec.ideal or skip is not None:
                 beliefs[r.id] = LeaderEstimate(scn.follower["staleness_limit"],
-                                               scn.follower["prediction"])
+                                               scn.follower["prediction"],
+                                               PoseLimits.for_robot(scn, r.leader))
     steps = [(i, agents[r.id], li, links.get(r.id), beliefs.get(r.id), r.id) for i, r, li in order]
     last_out: list = [None] * n                   # for skipped ticks: what stays applied
     last_done = [False] * n

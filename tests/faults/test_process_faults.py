@@ -160,11 +160,11 @@ def test_follower_frozen_watchdog_brakes_it_then_it_rearms(stack):
 
 def test_follower_killed_and_restarted_rearms_and_rejoins(stack):
     s = stack()
-    s.start(run_until=EARLY_T)
+    s.start(run_until=FAULT_T)                            # under way: away from its start pose
     killed = s.signal(3, signal.SIGKILL)
     assert s.alive.wait(s.alive_key(3), False, timeout=2)
     t_kill = s.scn_time(killed)
-    s.wait_time(t_kill + 2.0, timeout=2.0 / SPEED + 10)      # dead for 2 s, coasting
+    s.wait_time(t_kill + 2.0, timeout=2.0 / SPEED + 10)      # dead for 2 s, its axes braking
     s.start_robot(3)                                      # READY robot 3: axes re-armed
     ready = time.monotonic()
     t_ready = s.scn_time(ready)
