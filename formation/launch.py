@@ -11,9 +11,27 @@ robot's token are alive (a robot declares its token once its axes are armed), th
 then picks the start time.  Progress (simulated time, per-robot mode) goes to stderr:
 one updating line on a tty, a line every few seconds otherwise.
 
-The run ends at the scenario duration, or once every robot has been done for
-``formation.sim.SETTLE`` s, or on Ctrl-C (exit 130), or when a process dies (exit 1,
-with its last log lines).  Stopping: SIGINT to the robots, then to the plant (and the
+The run ends at the scenario duration (the plant's truth time, or the shared clock when
+no truth comes: the plant is down), or once every robot has been done for
+``formation.sim.SETTLE`` s, or on Ctrl-C (exit 130).  A process that dies unplanned does
+not end it (the robots detect a dead leader or plant and make their safe stop): the exit
+is recorded, and the launcher exits 1 at the end with its last log lines;
+``--on-exit stop`` stops everything at the first exit instead (and on a live process's
+token missing for LIVELINESS_GRACE s).  A lost token of a live process (e.g. frozen
+longer than the 1 s Zenoh lease) is logged once, and once more when it is back.  Without
+a robot process left, without the Zenoh router, or after a death before the start (the
+plant starts the clock only once every robot is there), the run stops.
+
+Fault plans: the scenario's ``[[process_faults]]`` (``target`` "robot N" | "plant",
+``kind`` kill | stop | restart, ``at``, ``duration``) are applied on the scenario clock
+(``(time.monotonic() - epoch) * speed - t0``, t0 from the plant's truth): kill = SIGKILL;
+stop = SIGSTOP, SIGCONT after ``duration``; restart = SIGKILL, then the same command
+line again after ``duration`` (the plant's with ``--resume``: it goes on from its
+checkpoint; a robot joins the running grid by itself).  A planned kill is no failure.
+
+Exit status: 130 interrupted > 1 a child died unplanned (or failed, or never got ready)
+> 3 collisions or envelope violations in metrics.json > 0.  Stopping: SIGCONT (a
+SIGSTOPped child ignores the rest), SIGINT to the robots, then to the plant (and the
 router), each followed by SIGTERM and SIGKILL after bounded waits; every child also
 gets PR_SET_PDEATHSIG so none outlives a killed launcher.
 
@@ -22,7 +40,16 @@ DIR receives: ``processes.json`` (as soon as the processes start), ``logs/*.log`
 a passive listener in the launcher), per-process ``timing-*.json`` and records
 (``plant.npz``, ``robot<N>.npz``), and, merged by control tick, ``trajectory.csv`` and
 ``metrics.json`` with the schema of ``formation simulate`` plus a ``launch`` key (loop
-timing, overruns, leader-pose age), the same figures and ``loop_timing.png``.
+timing, overruns, leader-pose age, ``events``: liveliness lost/back, exits, faults, each
+``{"t", "what", "process", "pid"}``; ``exits``: the unplanned ones), ``faults`` (one
+entry per [[process_faults]] entry: kind, target, at, applied_at, ended_at, pid and per
+follower ``back_in_slot_after``), ``complete`` and ``incomplete_reason``; the same
+figures and ``loop_timing.png``.  The merge rests on the plant's truth: a robot killed
+for good has no record (robots write theirs at exit), its reference columns are NaN;
+a restarted robot's or plant's record is the second process's (it overwrites the
+first's file; a SIGKILLed process writes none), so it starts at the restart.  The
+plant's truth samples the launcher received (10 Hz) go to ``truth-launcher.npz``; the
+merge fills the ticks plant.npz lacks from them (``launch.truth_filled_ticks``).
 """
 from __future__ import annotations
 
@@ -31,6 +58,7 @@ import ctypes
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -48,9 +76,10 @@ from .scenario import ScenarioError, load
 STOP_WAITS = (1.5, 1.0, 1.0)     # s after SIGINT, SIGTERM, SIGKILL
 READY_TIMEOUT = 60.0             # wall s for every token to appear
 LIVELINESS_GRACE = 3.0           # wall s a live child's token may be missing before the run
-                                 # fails: with the 1 s Zenoh lease an overloaded launcher
-                                 # (SCHED_OTHER under RT throttling) can drop a link that
-                                 # reconnects at once; a dead child is caught by poll()
+                                 # fails under --on-exit stop (by default a lost token is
+                                 # only logged): with the 1 s Zenoh lease an overloaded
+                                 # launcher (SCHED_OTHER under RT throttling) can drop a link
+                                 # that reconnects at once; a dead child is caught by poll()
 LOG_TAIL = 15
 RT_PLANT = 30                    # SCHED_FIFO priorities (the plant is the "hardware")
 RT_ROBOT = 20
@@ -68,12 +97,34 @@ def _pdeathsig() -> None:                       # runs in the child before exec
 class Child:
     def __init__(self, role: str, robot: int | None, cmd: list[str], log_path: Path, env=None):
         self.role, self.robot, self.cmd, self.log_path = role, robot, cmd, log_path
+        self.env = env
         log_path.parent.mkdir(parents=True, exist_ok=True)
         self.log = open(log_path, "wb")
+        self.pids: list[int] = []
+        self._start(cmd)
+
+    def _start(self, cmd: list[str]) -> None:
         self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL, preexec_fn=_pdeathsig, env=env)
+                                     stdin=subprocess.DEVNULL, preexec_fn=_pdeathsig, env=self.env)
         self.pid = self.proc.pid
+        self.pids.append(self.pid)
         self.stopping = False
+        self.planned_exit = False     # killed by a [[process_faults]] entry: not a failure
+        self.exit_seen = False        # its exit has been recorded (event / planned)
+        self.frozen = False           # SIGSTOPped by a [[process_faults]] entry
+        self.token_seen = False       # this process's liveliness token has appeared
+        self.lost_at: float | None = None     # wall time its token went missing (alive)
+        self.lost_reported = False
+        self.started_wall = time.monotonic()
+
+    def restart(self, extra: list[str] = ()) -> None:
+        """Start the same command again (the old process is gone), same log (appended)."""
+        self.log.write(f"--- formation launch: restarted (was pid {self.pid}) ---\n".encode())
+        self.log.flush()
+        self._start([*self.cmd, *extra])
+        self.restarted = True
+
+    restarted = False
 
     @property
     def name(self) -> str:
@@ -92,13 +143,32 @@ class Child:
         return lines[-n:]
 
     def info(self) -> dict:
-        return {"role": self.role, "robot": self.robot, "pid": self.pid, "cmd": self.cmd,
-                "log": str(self.log_path)}
+        return {"role": self.role, "robot": self.robot, "pid": self.pid, "pids": list(self.pids),
+                "cmd": self.cmd, "log": str(self.log_path)}
+
+
+def exit_desc(code: int | None) -> str:
+    """'SIGKILL' for a death by signal, 'status 1' for an exit."""
+    if code is None:
+        return "running"
+    if code < 0:
+        try:
+            return signal.Signals(-code).name
+        except ValueError:
+            return f"signal {-code}"
+    return f"status {code}"
 
 
 def stop_children(children: list[Child], waits=STOP_WAITS) -> None:
-    """SIGINT, then SIGTERM, then SIGKILL, each with a bounded wait."""
+    """SIGCONT (a SIGSTOPped child ignores the rest until continued), then SIGINT, then
+    SIGTERM, then SIGKILL, each with a bounded wait."""
     alive = [c for c in children if c.poll() is None]
+    for c in alive:
+        try:
+            os.kill(c.pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+        c.frozen = False
     for sig, wait in zip((signal.SIGINT, signal.SIGTERM, signal.SIGKILL), waits):
         for c in alive:
             c.stopping = True
@@ -151,36 +221,120 @@ def _interp(a: np.ndarray, fill: float = 0.0, angle: bool = False) -> np.ndarray
     return out
 
 
-def merge(scn, out: Path) -> dict | None:
-    """plant.npz + robot<N>.npz -> trajectory cols (same schema as simulate), by tick."""
+LEAD_FILL_TICKS = 5      # a record starting this few ticks late: start pose, as a skipped tick
+TRUTH_FILE = "truth-launcher.npz"
+TRUTH_GAP = 0.25         # s: launcher truth samples (10 Hz) further apart are not interpolated
+
+
+def save_truth(scn, out: Path, samples) -> Path | None:
+    """The plant's truth samples the launcher received (10 Hz) -> ``truth-launcher.npz``
+    (t (M,), ids (N,), state (M, N, 5)): what merge falls back on where plant.npz has no
+    ticks (a killed plant writes none; a restarted one's record starts at its resume)."""
+    ids = [r.id for r in scn.robots]
+    rows = {}
+    for t, rids, states in samples:
+        col = {rid: i for i, rid in enumerate(rids)}
+        if set(col) != set(ids):
+            continue
+        rows[round(float(t), 6)] = np.asarray([states[col[rid]] for rid in ids], dtype=float)
+    if not rows:
+        return None
+    tt = np.array(sorted(rows))
+    from agents.runtime import atomic_save_npz
+    p = out / TRUTH_FILE
+    atomic_save_npz(p, t=tt, ids=np.asarray(ids), state=np.stack([rows[t] for t in tt]))
+    return p
+
+
+def _truth_at(tk: np.ndarray, tt: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """(len(tk), N, 5) states at times tk linearly interpolated between truth samples
+    (theta on the short way), NaN where the neighbouring samples are > TRUTH_GAP apart."""
+    out = np.full((len(tk), S.shape[1], S.shape[2]), np.nan)
+    if not len(tt):
+        return out
+    hi = np.searchsorted(tt, tk)
+    exact = (hi < len(tt)) & (tt[np.minimum(hi, len(tt) - 1)] == tk)
+    out[exact] = S[hi[exact]]
+    mid = ~exact & (hi > 0) & (hi < len(tt))
+    lo, h = hi[mid] - 1, hi[mid]
+    ok = tt[h] - tt[lo] <= TRUTH_GAP
+    lo, h, k = lo[ok], h[ok], np.nonzero(mid)[0][ok]
+    f = ((tk[k] - tt[lo]) / (tt[h] - tt[lo]))[:, None, None]
+    d = S[h] - S[lo]
+    d[:, :, 2] = (d[:, :, 2] + np.pi) % (2 * np.pi) - np.pi
+    v = S[lo] + f * d
+    v[:, :, 2] = (v[:, :, 2] + np.pi) % (2 * np.pi) - np.pi
+    out[k] = v
+    return out
+
+
+def merge(scn, out: Path, gone=(), info: dict | None = None) -> dict | None:
+    """plant.npz + robot<N>.npz -> trajectory cols (same schema as simulate), by tick.
+
+    The plant's truth is the backbone.  A robot whose record is missing (a SIGKILLed
+    process writes none) or that is in ``gone`` (its process was not running at the end)
+    does not cut the run short: after its record ends (or throughout, without one) its
+    reference and surface columns are NaN and its torques are the ones the plant applied
+    (plant.npz ``tau``).  A restarted robot's record (the second process's; the first
+    one's was lost with it) starts late: NaN before it.  Only the records of robots that
+    ran to the end bound the last tick, as before.  Ticks plant.npz lacks (a killed
+    plant writes none, a restarted one's record starts at its resume) are filled from
+    the launcher's 10 Hz truth (TRUTH_FILE, interpolated); ``info["truth_filled_ticks"]``
+    counts them."""
     from .report import rows_from_grid
     from .sim import SETTLE
-    pf = out / "plant.npz"
-    if not pf.exists():
-        return None
-    plant = np.load(pf)
-    state = plant["state"]                       # (K, N, 5)
-    K = len(state)
+    rate = scn.control["rate_hz"]
     ids = [r.id for r in scn.robots]
+    pf, tf = out / "plant.npz", out / TRUTH_FILE
+    truth = np.load(tf) if tf.exists() else None
+    if truth is not None and [int(i) for i in truth["ids"]] != ids:
+        truth = None
+    if pf.exists():
+        plant = np.load(pf)
+        state = np.array(plant["state"], dtype=float)                 # (K, N, 5)
+        ptau = plant["tau"] if "tau" in plant.files else None      # (K, N, 2): right, left
+    elif truth is not None and len(truth["t"]):
+        state = np.full((int(math.floor(float(truth["t"][-1]) * rate + 1e-9)) + 1, len(ids), 5), np.nan)
+        ptau = None
+    else:
+        return None
+    if truth is not None:
+        miss = np.nonzero(np.isnan(state).any(axis=(1, 2)))[0]
+        if len(miss):
+            got = _truth_at(miss / rate, np.asarray(truth["t"], float), np.asarray(truth["state"], float))
+            ok = ~np.isnan(got).any(axis=(1, 2))
+            state[miss[ok]] = got[ok]
+            if info is not None:
+                info["truth_filled_ticks"] = int(ok.sum())
+    K = len(state)
+    gone = set(gone)
     recs = {}
+    span: dict[int, tuple[int, int]] = {}        # first, last valid tick of each record
     for rid in ids:
         f = out / f"robot{rid}.npz"
-        recs[rid] = np.load(f) if f.exists() else None
-    last = K - 1
-    for rid, r in recs.items():
-        if r is None:
-            return None
-        valid = np.nonzero(~np.isnan(r["t"]))[0]
-        if not len(valid):
-            return None
-        last = min(last, int(valid[-1]))
-    last = min(last, int(np.nonzero(~np.isnan(state[:, 0, 0]))[0][-1]))
+        r = np.load(f) if f.exists() else None
+        valid = np.nonzero(~np.isnan(r["t"]))[0] if r is not None else []
+        if r is None or not len(valid):
+            recs[rid] = None
+            gone.add(rid)
+            continue
+        recs[rid] = r
+        span[rid] = (int(valid[0]), int(valid[-1]))
+    pvalid = np.nonzero(~np.isnan(state[:, 0, 0]))[0]
+    if not len(pvalid):
+        return None
+    last = min(K - 1, int(pvalid[-1]))
+    for rid in ids:
+        if rid not in gone:
+            last = min(last, span[rid][1])
     if last < 1:
         return None
     # the simulator's end rule: every robot done for SETTLE s
-    rate = scn.control["rate_hz"]
     done = np.ones(last + 1, dtype=bool)
     for rid in ids:
+        if recs[rid] is None:
+            done[:] = False
+            break
         done &= np.nan_to_num(recs[rid]["done"][:last + 1]) > 0.5
     need = int(round(SETTLE * rate))
     run = 0
@@ -193,17 +347,37 @@ def merge(scn, out: Path) -> dict | None:
     t = np.arange(T) / rate
     fields = {}
     # a tick a robot skipped (overrun) has no record: the reference and the surfaces are
-    # interpolated between its neighbours, the torque is held (as the axis holds it)
+    # interpolated between its neighbours, the torque is held (as the axis holds it);
+    # outside its record's span: NaN, the torque the plant applied
     for name in ("x_ref", "y_ref", "theta_ref", "tau_right", "tau_left", "s1", "s2"):
         cols = []
         for i, rid in enumerate(ids):
-            a = recs[rid][name][:T]
+            r = recs[rid]
+            if name.startswith("tau"):
+                j = 0 if name == "tau_right" else 1
+                outside = (ptau[:T, i, j].astype(float) if ptau is not None and len(ptau) >= T
+                           else np.full(T, np.nan))
+            else:
+                outside = np.full(T, np.nan)
+            if r is None:
+                cols.append(outside)
+                continue
+            a = np.full(T, np.nan)
+            n = min(T, len(r[name]))
+            a[:n] = r[name][:n]
+            k0, k1 = span[rid]
             fill = {"x_ref": scn.robots[i].start[0], "y_ref": scn.robots[i].start[1],
                     "theta_ref": scn.robots[i].start[2]}.get(name, 0.0)
-            if name.startswith("tau"):
-                cols.append(_ffill(a, fill))
-            else:
-                cols.append(_interp(a, fill, angle=name == "theta_ref"))
+            lo = 0 if k0 <= LEAD_FILL_TICKS else k0
+            hi = min(T, k1 + 1)
+            col = outside.copy()
+            if hi > lo:
+                seg = a[lo:hi]
+                if name.startswith("tau"):
+                    col[lo:hi] = _ffill(seg, fill)
+                else:
+                    col[lo:hi] = _interp(seg, fill, angle=name == "theta_ref")
+            cols.append(col)
         fields[name] = np.stack(cols, axis=1)
     for j, name in enumerate(("x", "y", "theta", "v", "w")):
         fields[name] = state[:T, :, j]
@@ -294,19 +468,70 @@ def write_loop_figure(scn, out: Path) -> Path | None:
     return p
 
 
-def finish(scn, out: Path, wall: float, figures: bool = True) -> dict | None:
-    """Merge the records, write trajectory.csv, metrics.json (+ launch extras), figures."""
+IN_SLOT = 0.1            # m: a follower is back in its slot below this formation error
+
+
+def fault_report(scn, cols: dict | None, faults: list[dict]) -> list[dict]:
+    """metrics.json 'faults': the launcher's entries plus, per follower, back_in_slot_after:
+    the first time from the end of the fault (its SIGCONT / restart; for a kill the
+    kill) at which the follower's formation error (to its slot from the leader's TRUE
+    pose) is < IN_SLOT, minus that time (None if never)."""
+    out = [dict(f) for f in faults]
+    if cols is None:
+        return out
+    from .metrics import formation_errors
+    from .report import grid_from_rows
+    grid = grid_from_rows(cols, [r.id for r in scn.robots])
+    ferr = formation_errors(scn, grid)
+    t = grid.t
+    for f in out:
+        ref = f.get("applied_at") if f.get("kind") == "kill" else f.get("ended_at")
+        back = {}
+        for rid, e in ferr.items():
+            if ref is None:
+                back[str(rid)] = None
+                continue
+            hit = np.nonzero((t >= ref - 1e-9) & (e < IN_SLOT))[0]
+            back[str(rid)] = float(t[hit[0]] - ref) if len(hit) else None
+        f["back_in_slot_after"] = back
+    return out
+
+
+def finish(scn, out: Path, wall: float, figures: bool = True, run: dict | None = None) -> dict | None:
+    """Merge the records, write trajectory.csv, metrics.json (+ launch extras), figures.
+
+    ``run`` (from the launcher): ``gone`` (robot ids not running at the end), ``faults``
+    (the applied [[process_faults]]), ``events`` (liveliness, exits, faults), ``complete``
+    and ``incomplete_reason``; metrics.json gets ``faults``, ``launch.events``,
+    ``complete`` and ``incomplete_reason``."""
     from .metrics import compute_metrics
     from .report import write_metrics_json, write_trajectory_csv
-    cols = merge(scn, out)
+    run = run or {}
+    info: dict = {}
+    cols = merge(scn, out, gone=run.get("gone", ()), info=info)
     extras = launch_extras(scn, out)
+    if "truth_filled_ticks" in info:
+        extras["truth_filled_ticks"] = info["truth_filled_ticks"]
+    extras["events"] = list(run.get("events", []))
+    if run.get("exits") is not None:
+        extras["exits"] = list(run["exits"])
+    complete = bool(run.get("complete", True))
+    reason = run.get("incomplete_reason")
+    faults = fault_report(scn, cols, run.get("faults", []))
     if cols is None:
-        (out / "metrics.json").write_text(json.dumps({"scenario": scn.name, "complete": False,
-                                                      "launch": extras}, indent=2) + "\n")
+        if complete:
+            complete, reason = False, ("no plant record" if not (out / "plant.npz").exists()
+                                       else "records could not be merged")
+        write_metrics_json(out / "metrics.json", {
+            "scenario": scn.name, "complete": False, "incomplete_reason": reason,
+            "faults": faults, "launch": extras})
         return None
     write_trajectory_csv(out / "trajectory.csv", cols)
     metrics = compute_metrics(scn, cols, wall)
     metrics["launch"] = extras
+    metrics["faults"] = faults
+    metrics["complete"] = complete
+    metrics["incomplete_reason"] = None if complete else reason
     write_metrics_json(out / "metrics.json", metrics)
     if figures:
         try:
@@ -353,7 +578,10 @@ class Progress:
         self.last = 0.0
         self.every = 0.2 if self.tty else 5.0
         self.t = 0.0
+        self.t0: float | None = None      # the plant's start time on the clock (from truth)
+        self.T = 1.0 / scn.control["rate_hz"]
         self.modes: dict[int, str] = {r.id: "starting" for r in scn.robots}
+        self.truth: list[tuple[float, tuple[int, ...], tuple]] = []    # (t, ids, states) at 10 Hz
         self.lock = threading.Lock()
         from agents.faults import Rejects
         self.rejects = Rejects("formation launch", stream)   # bad status/truth samples
@@ -374,7 +602,8 @@ class Progress:
         with self.lock:
             text = self.line(wall)
         if self.tty:
-            self.stream.write("\r" + text[:160].ljust(160)[:max(20, os.get_terminal_size().columns - 1)])
+            cols = shutil.get_terminal_size().columns    # (80, 24) when not a terminal
+            self.stream.write("\r" + text[:160].ljust(160)[:max(20, cols - 1)])
         else:
             self.stream.write(text + "\n")
         self.stream.flush()
@@ -391,19 +620,204 @@ def _wants_router(scn, flag: bool) -> bool:
     return bool(flag or (isinstance(z, dict) and z.get("router")))
 
 
+ON_EXIT = ("continue", "stop")
+LOST_CONFIRM = 0.1               # wall s a token must stay missing (process alive) to count:
+                                 # a dying process's token may go a moment before poll() sees it
+CLOCK_END_GRACE = 0.5            # scenario s past the duration on the clock when no truth comes
+
+
+def _r(t: float | None) -> float | None:
+    return None if t is None else round(float(t), 3)
+
+
+class Supervisor:
+    """The run's bookkeeping: the scenario's [[process_faults]] on the scenario clock,
+    child exits (planned or not), liveliness lost/back, and the events of it all."""
+
+    def __init__(self, scn, children: list[Child], speed: float, quiet: bool,
+                 restart_args=None, on_restart=None, stream=sys.stderr):
+        from .scenario import process_fault_robot
+        self.scn, self.children, self.speed, self.quiet = scn, children, speed, quiet
+        self.stream = stream
+        self.restart_args = restart_args or (lambda c: [])
+        self.on_restart = on_restart or (lambda c: None)
+        self.pending: list[tuple[dict, Child]] = []
+        for f in sorted(scn.extra.get("process_faults", ()), key=lambda f: f["at"]):
+            rid = process_fault_robot(f["target"])
+            c = next(c for c in children if (c.role == "plant" if rid is None
+                                             else c.role == "robot" and c.robot == rid))
+            self.pending.append((f, c))
+        self.active: list[tuple[float, dict, Child]] = []     # (scenario end, entry, child)
+        self.faults: list[dict] = []
+        self.events: list[dict] = []
+        self.exits: list[dict] = []                           # unplanned
+        self.dead_unplanned: list[Child] = []
+
+    def say(self, text: str) -> None:
+        if not self.quiet:
+            print(f"formation launch: {text}", file=self.stream, flush=True)
+
+    def event(self, t: float | None, what: str, c: Child, **extra) -> None:
+        self.events.append({"t": _r(t), "what": what, "process": c.name, "pid": c.pid, **extra})
+
+    def next_due(self) -> float | None:
+        due = [f["at"] for f, _ in self.pending] + [end for end, _, _ in self.active]
+        return min(due) if due else None
+
+    # --- faults --------------------------------------------------------------------------
+    def run_due(self, t: float, now_t) -> None:
+        """Apply every fault due at scenario time t (ends of running faults first)."""
+        for item in sorted([a for a in self.active if a[0] <= t], key=lambda a: a[0]):
+            self.active.remove(item)
+            self._end(item[1], item[2], now_t())
+        while self.pending and self.pending[0][0]["at"] <= t:
+            f, c = self.pending.pop(0)
+            self._apply(f, c, now_t)
+
+    def _apply(self, f: dict, c: Child, now_t) -> None:
+        entry = {"kind": f["kind"], "target": f["target"], "at": f["at"],
+                 "duration": f["duration"], "applied_at": None, "ended_at": None, "pid": c.pid}
+        self.faults.append(entry)
+        if c.poll() is not None:
+            entry["skipped"] = f"{c.name} not running ({exit_desc(c.poll())})"
+            self.event(now_t(), f"fault {f['kind']} skipped: not running", c)
+            self.say(f"{c.name}: fault {f['kind']} at t={f['at']:g} s skipped: not running")
+            return
+        sig = signal.SIGSTOP if f["kind"] == "stop" else signal.SIGKILL
+        if sig == signal.SIGKILL:
+            c.planned_exit = True
+        try:
+            os.kill(c.pid, sig)
+        except ProcessLookupError:
+            pass
+        t = now_t()
+        entry["applied_at"] = _r(t)
+        if f["kind"] == "stop":
+            c.frozen = True
+            self.active.append((t + f["duration"], entry, c))
+        elif f["kind"] == "restart":
+            self.active.append((t + f["duration"], entry, c))
+        self.event(t, f"fault {f['kind']} applied ({sig.name})", c)
+        self.say(f"{c.name} (pid {c.pid}): fault {f['kind']} ({sig.name}) at t={t:.3f} s"
+                 + (f" for {f['duration']:g} s" if f["duration"] else ""))
+
+    def _end(self, entry: dict, c: Child, t: float | None, run_over: bool = False) -> None:
+        if entry["kind"] == "stop":
+            try:
+                os.kill(c.pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+            c.frozen = False
+            entry["ended_at"] = _r(t)
+            self.event(t, "fault stop ended (SIGCONT)" + (": the run is over" if run_over else ""), c)
+            self.say(f"{c.name} (pid {c.pid}): SIGCONT at t={t:.3f} s")
+        elif run_over:
+            entry["not_restarted"] = "the run ended first"
+        else:                                          # restart: the same command again
+            try:
+                c.proc.wait(timeout=5.0)               # SIGKILLed: reaped at once
+            except subprocess.TimeoutExpired:
+                pass
+            old = c.pid
+            c.exit_seen = True
+            c.restart(self.restart_args(c))
+            entry["ended_at"] = _r(t)
+            entry["new_pid"] = c.pid
+            self.event(t, f"restarted (was pid {old})", c)
+            self.say(f"{c.name}: restarted at t={t:.3f} s, pid {c.pid} (was {old})")
+            self.on_restart(c)
+
+    def finalize(self, t: float | None) -> None:
+        """The run is over: continue what is stopped, note what never came."""
+        for end, entry, c in sorted(self.active, key=lambda a: a[0]):
+            self._end(entry, c, t, run_over=True)
+        self.active = []
+        for f, c in self.pending:
+            self.faults.append({"kind": f["kind"], "target": f["target"], "at": f["at"],
+                                "duration": f["duration"], "applied_at": None, "ended_at": None,
+                                "pid": None, "skipped": "the run ended first"})
+        self.pending = []
+
+    # --- exits and liveliness ------------------------------------------------------------
+    def check_exits(self, t: float | None, progress) -> list[Child]:
+        """Record children that exited since the last call; returns the unplanned ones."""
+        new = []
+        for c in self.children:
+            code = c.poll()
+            if code is None or c.exit_seen:
+                continue
+            c.exit_seen = True
+            if c.robot is not None:
+                with progress.lock:
+                    progress.modes[c.robot] = "dead"
+            if c.planned_exit:
+                self.event(t, f"exited ({exit_desc(code)}, planned)", c)
+                continue
+            new.append(c)
+            self.dead_unplanned.append(c)
+            self.exits.append({"process": c.name, "pid": c.pid, "status": code if code >= 0 else None,
+                               "signal": exit_desc(code) if code < 0 else None, "t": _r(t)})
+            self.event(t, f"exited unplanned ({exit_desc(code)})", c)
+            self.say(f"{c.name} (pid {c.pid}) exited: {exit_desc(code)}"
+                     + (f" at t={t:.2f} s" if t is not None else ""))
+        return new
+
+    def check_liveliness(self, watcher, keyof, t: float | None) -> list[Child]:
+        """Log a lost token of a live process once, and once more when it is back.
+        Returns the live, not-frozen children whose token has been missing for more than
+        LIVELINESS_GRACE (the strict policy, --on-exit stop, ends the run on them)."""
+        now = time.monotonic()
+        long_lost = []
+        for c in self.children:
+            key = keyof(c)
+            if key is None or c.poll() is not None:
+                c.lost_at = None
+                c.lost_reported = False
+                continue
+            if watcher.is_alive(key):
+                if not c.token_seen:
+                    c.token_seen = True
+                    if c.restarted:
+                        dt = now - c.started_wall
+                        self.event(t, f"ready {dt:.1f} s after its restart", c)
+                        self.say(f"{c.name}: ready {dt:.1f} s after its restart")
+                if c.lost_at is not None and c.lost_reported:
+                    dt = now - c.lost_at
+                    self.event(t, f"liveliness back after {dt:.1f} s", c, after=round(dt, 3))
+                    self.say(f"{c.name}: liveliness back after {dt:.1f} s")
+                c.lost_at = None
+                c.lost_reported = False
+                continue
+            if not c.token_seen:
+                continue                        # (re)starting: not ready yet
+            if c.lost_at is None:
+                c.lost_at = now
+                c.lost_t = t
+            elif not c.lost_reported and now - c.lost_at >= LOST_CONFIRM:
+                c.lost_reported = True
+                self.event(c.lost_t, "liveliness lost (process alive)", c)
+                self.say(f"{c.name}: liveliness lost (process alive)")
+            if c.lost_at is not None and now - c.lost_at > LIVELINESS_GRACE and not c.frozen:
+                long_lost.append(c)
+        return long_lost
+
+
 def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
            can_interface: str = "auto", figures: bool = True, quiet: bool = False,
-           extra_robot_args: list[str] | None = None, realtime: bool = True) -> int:
+           extra_robot_args: list[str] | None = None, realtime: bool = True,
+           on_exit: str = "continue") -> int:
     from agents.runtime import can_channel, team_name
     from protocol import keys
-    from protocol.messages import Status, Truth
     from protocol.zenoh_config import AliveWatcher, free_tcp_port, open_session, peer_config
     from .sim import SETTLE
 
+    if on_exit not in ON_EXIT:
+        raise ValueError(f"on_exit must be one of {ON_EXIT}, got {on_exit!r}")
     scn = load(scenario)
     ids = [r.id for r in scn.robots]
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("plant.npz", "trajectory.csv", "metrics.json", *(f"robot{r.id}.npz" for r in scn.robots)):
+    for stale in ("plant.npz", "trajectory.csv", "metrics.json", "plant-checkpoint.json", TRUTH_FILE,
+                  *(f"robot{r.id}.npz" for r in scn.robots)):
         try:
             (out / stale).unlink()
         except FileNotFoundError:
@@ -421,6 +835,9 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
     children: list[Child] = []
     session = watcher = canlog = None
     failed: list[Child] = []
+    reasons: list[str] = []
+    sup: Supervisor | None = None
+    gone: set[int] = set()
     t_start = time.monotonic()
     progress = Progress(scn)
     rc = 0
@@ -435,6 +852,19 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
              "launcher_pid": os.getpid(), "processes": [c.info() for c in children]},
             indent=2) + "\n")
 
+    def scn_t() -> float | None:
+        """Scenario time now on the shared clock (None until the plant's t0 is known)."""
+        with progress.lock:
+            t0 = progress.t0
+        return None if t0 is None else (time.monotonic() - epoch) * speed - t0
+
+    def keyof(c: Child) -> str | None:
+        if c.role == "plant":
+            return keys.alive_plant_key(team)
+        if c.role == "robot":
+            return keys.alive_robot_key(team, c.robot)
+        return None
+
     try:
         port = free_tcp_port()
         endpoint = f"tcp/127.0.0.1:{port}"
@@ -446,9 +876,10 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
         else:
             session = open_session(peer_config(listen=[endpoint]))
         watcher = AliveWatcher(session, keys.all_alive_key(team))
-        status_sub = session.declare_subscriber(keys.all_status_key(team),
+        status_sub = session.declare_subscriber(keys.all_status_key(team),      # noqa: F841
                                                 lambda s: _on_status(s, progress))
-        truth_sub = session.declare_subscriber(keys.truth_key(team), lambda s: _on_truth(s, progress))
+        truth_sub = session.declare_subscriber(keys.truth_key(team),            # noqa: F841
+                                               lambda s: _on_truth(s, progress))
         canlog = CanLog(scn, can_interface, out, can_prefix)
         zc = ["--connect", endpoint]
         rt_plant = ["--rt-priority", str(RT_PLANT)] if realtime else []
@@ -462,9 +893,17 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
                                                   *(extra_robot_args or [])],
                                   out / "logs" / f"robot{r.id}.log"))
         write_processes()
+        # a restarted plant goes on from its checkpoint (plant/checkpoint.py); a restarted
+        # robot joins the running grid by itself
+        sup = Supervisor(scn, children, speed, quiet,
+                         restart_args=lambda c: ["--resume"] if c.role == "plant" else [],
+                         on_restart=lambda c: write_processes())
         if not quiet:
             print(f"formation launch: {scn.name}: plant + {len(scn.robots)} robots, speed {speed:g}x "
                   f"-> {out}", file=sys.stderr)
+            print("formation launch: zenoh: no authentication (any process on the endpoint may "
+                  "read and put poses; docs/zenoh-security.md)", file=sys.stderr)
+            _capacity_warning(scn, speed)
 
         # --- readiness (liveliness tokens) ---
         want = [keys.alive_plant_key(team)] + [keys.alive_robot_key(team, r.id) for r in scn.robots]
@@ -473,10 +912,15 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
             dead = [c for c in children if c.poll() is not None]
             if dead or interrupted.is_set() or time.monotonic() > deadline:
                 failed = dead
+                sup.check_exits(None, progress)
+                if dead:
+                    reasons.append("not ready: " + ", ".join(f"{c.name} exited ({exit_desc(c.poll())})"
+                                                             for c in dead))
                 if not dead and not interrupted.is_set():
                     missing = sorted(set(want) - set(watcher.alive))
                     print(f"formation launch: not ready after {READY_TIMEOUT:.0f} s: {missing}",
                           file=sys.stderr)
+                    reasons.append(f"not ready after {READY_TIMEOUT:.0f} s")
                     rc = 1
                 break
         ready_wall = time.monotonic() - t_start
@@ -486,22 +930,41 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
 
         # --- run ---
         done_since: float | None = None
-        lost_since: dict[str, float] = {}
         while rc == 0 and not failed and not interrupted.is_set():
-            interrupted.wait(0.05)
-            dead = [c for c in children if c.poll() is not None]
-            if dead:
-                failed = dead
+            wait = 0.05
+            due, now_t = sup.next_due(), scn_t()
+            if due is not None and now_t is not None:
+                wait = min(wait, max(0.0, (due - now_t) / speed))
+            if wait > 0 and interrupted.wait(wait):
                 break
-            now_w = time.monotonic()
-            for k in want:
-                if watcher.is_alive(k):
-                    lost_since.pop(k, None)
-                else:
-                    lost_since.setdefault(k, now_w)
-            lost = sorted(k for k, t_lost in lost_since.items() if now_w - t_lost > LIVELINESS_GRACE)
-            if lost:
-                print(f"formation launch: liveliness lost: {lost}", file=sys.stderr)
+            now_t = scn_t()
+            if now_t is not None:
+                sup.run_due(now_t, scn_t)
+            now_t = scn_t()
+            new_dead = sup.check_exits(now_t, progress)
+            if new_dead and (on_exit == "stop" or now_t is None
+                             or any(c.role == "router" for c in new_dead)):
+                failed = new_dead
+                if on_exit != "stop":
+                    why = ("the Zenoh router is gone" if any(c.role == "router" for c in new_dead)
+                           else "a process died before the start (the plant waits for every robot)")
+                    print(f"formation launch: {why}: stopping", file=sys.stderr)
+                break
+            if now_t is None and time.monotonic() - t_start - ready_wall > READY_TIMEOUT:
+                print(f"formation launch: no truth from the plant {READY_TIMEOUT:.0f} s after "
+                      "readiness: stopping", file=sys.stderr)
+                reasons.append("the run never started")
+                rc = 1
+                break
+            if not any(c.poll() is None for c in children if c.role == "robot") and \
+                    not any(c.role == "robot" for _, _, c in sup.active):
+                print("formation launch: no robot process left: stopping", file=sys.stderr)
+                break
+            long_lost = sup.check_liveliness(watcher, keyof, scn_t())
+            if long_lost and on_exit == "stop":
+                names = sorted(c.name for c in long_lost)
+                print(f"formation launch: liveliness lost: {names}", file=sys.stderr)
+                reasons.append("liveliness lost: " + ", ".join(names))
                 rc = 1
                 break
             with progress.lock:
@@ -511,6 +974,9 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
                 progress.show(time.monotonic() - t_start)
             if t >= scn.duration:
                 break
+            now_t = scn_t()
+            if now_t is not None and now_t >= scn.duration + CLOCK_END_GRACE:
+                break                               # no truth (the plant is down): the clock
             if all_done:
                 done_since = t if done_since is None else done_since
                 if t - done_since >= SETTLE + 1.0:
@@ -521,6 +987,12 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
             progress.show(time.monotonic() - t_start, force=True)
             progress.end()
     finally:
+        gone = {c.robot for c in children if c.role == "robot" and c.poll() is not None}
+        if sup is not None:
+            try:
+                sup.finalize(scn_t())                # SIGCONT what a fault stopped
+            except Exception as e:
+                print(f"formation launch: ending the faults: {e}", file=sys.stderr)
         robots = [c for c in children if c.role == "robot"]
         stop_children(robots)
         stop_children([c for c in children if c.role == "plant"])
@@ -534,20 +1006,41 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
         stop_children([c for c in children if c.role == "router"])
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
+        if children:
+            try:
+                write_processes()
+            except OSError:
+                pass
 
     wall = time.monotonic() - t_start
-    bad = list(failed)
+    try:
+        with progress.lock:
+            samples = list(progress.truth)
+        save_truth(scn, out, samples)
+    except Exception as e:
+        print(f"formation launch: could not save the truth samples: {e}", file=sys.stderr)
+    unplanned = list(sup.dead_unplanned) if sup is not None else []
+    bad = list(dict.fromkeys([*failed, *unplanned]))
+    for e in (sup.exits if sup is not None else []):
+        reasons.append(f"child died: {e['process']} ({e['signal'] or 'status ' + str(e['status'])})")
     for c in children:
         code = c.poll()
-        if c not in bad and code not in (0, None) and not (c.stopping and code in (-2, -15, 130)):
+        if c not in bad and code not in (0, None) and not c.planned_exit \
+                and not (c.stopping and code in (-2, -15, 130)):
             bad.append(c)
+            reasons.append(f"child failed: {c.name} ({exit_desc(code)})")
     for c in bad:
         print(f"formation launch: {c.name} (pid {c.pid}) exited with status {c.poll()}; last lines "
               f"of {c.log_path}:", file=sys.stderr)
         for line in c.tail():
             print(f"  | {line}", file=sys.stderr)
+    if interrupted.is_set():
+        reasons.insert(0, "interrupted")
+    run_info = {"gone": gone, "faults": sup.faults if sup else [], "events": sup.events if sup else [],
+                "exits": sup.exits if sup else [], "complete": not reasons,
+                "incomplete_reason": "; ".join(dict.fromkeys(reasons)) or None}
     try:
-        metrics = finish(scn, out, wall, figures=figures and not interrupted.is_set())
+        metrics = finish(scn, out, wall, figures=figures and not interrupted.is_set(), run=run_info)
     except Exception as e:
         print(f"formation launch: could not merge the records: {e}", file=sys.stderr)
         metrics = None
@@ -568,13 +1061,42 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
         rej = progress.rejects.snapshot()
         if rej:
             lines.append("rejected samples: " + ", ".join(f"{k} {v}" for k, v in sorted(rej.items())))
+        for f in metrics.get("faults", []):
+            back = ", ".join(f"{k}: {'never' if v is None else f'{v:.2f} s'}"
+                             for k, v in (f.get("back_in_slot_after") or {}).items())
+            lines.append(f"fault {f['kind']} {f['target']} at {f['at']:g} s: applied "
+                         f"{f['applied_at']}, ended {f['ended_at']}; back in slot after: {back or '-'}")
         print("\n".join(lines))
     if interrupted.is_set():
         print("formation launch: interrupted", file=sys.stderr)
         return 130
     if bad or rc:
+        why = "; ".join(dict.fromkeys(reasons)) or "a process failed"
+        print(f"formation launch: exit 1: {why}", file=sys.stderr)
         return 1
+    if metrics is not None:
+        coll = int(metrics.get("collisions") or 0)
+        env = int(metrics.get("envelope_violations", 0) or 0)
+        if coll > 0 or env > 0:
+            print(f"formation launch: exit 3: {coll} collision(s), {env} envelope violation(s)",
+                  file=sys.stderr)
+            return 3
     return 0
+
+
+def _capacity_warning(scn, speed: float) -> None:
+    """One line when the team is beyond what this machine sustains (formation.capacity):
+    its robots would overrun and stop with 'overload' instead of holding the formation."""
+    from .capacity import HEADROOM, estimate
+    try:
+        est = estimate(scn, speed)
+    except Exception:                     # an estimate must never stop a launch
+        return
+    if not est["fits"]:
+        print(f"formation launch: warning: {est['robots']} robots at {speed:g}x need about "
+              f"{est['need_cores']:.1f} CPUs by this machine's measured cost, it has "
+              f"{est['cores']} (plan: {HEADROOM:.0%}); expect overruns, and robots that cannot "
+              "hold their rate stop with 'overload'", file=sys.stderr)
 
 
 def _open_when_up(router: Child, endpoint: str, open_session, peer_config):
@@ -614,6 +1136,11 @@ def _on_truth(sample, progress: Progress) -> None:
         return
     with progress.lock:
         progress.t = max(progress.t, tr.t)
+        progress.truth.append((tr.t, tr.robot_ids, tr.states))
+        if tr.t > 0:      # stamp = clock now, t = now - t0 (within a physics step); the
+            # samples before the start (the plant publishes from the moment it picks t0)
+            # carry t = 0 and say nothing about t0
+            progress.t0 = round((tr.stamp - tr.t) / progress.T) * progress.T
 
 
 # --- CLI ------------------------------------------------------------------------------------------
@@ -629,6 +1156,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="do not ask for SCHED_FIFO for the plant and robot processes")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress line, no summary")
+    p.add_argument("--on-exit", choices=ON_EXIT, default="continue",
+                   help="an unplanned child exit: continue (default: the others go on, the robots "
+                   "make their safe stop; exit 1 at the end) | stop (stop everything at once, as "
+                   "does a token missing for LIVELINESS_GRACE s)")
 
 
 def run(args) -> int:
@@ -639,7 +1170,7 @@ def run(args) -> int:
     out = Path(args.out) if args.out else Path("results") / f"{scn.name}-launch"
     return launch(args.scenario, out, speed=args.speed, router=args.router,
                   can_interface=args.can_interface, figures=not args.no_figures, quiet=args.quiet,
-                  realtime=not args.no_realtime)
+                  realtime=not args.no_realtime, on_exit=args.on_exit)
 
 
 def register_cli(sub) -> None:

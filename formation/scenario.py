@@ -13,6 +13,7 @@ extend :data:`SECTIONS`.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -125,8 +126,26 @@ CAN_FAULT_KEYS: dict[str, tuple[str, Any]] = {   # faults on one robot's CAN cha
     "delay": ("float0", 0.02),                  # s, kind = "delay"
     "direction": ("choice:rx,tx,both", "rx"),   # rx = feedback to the robot, tx = its commands
 }
+PROCESS_FAULT_KEYS: dict[str, tuple[str, Any]] = {   # executed by `formation launch`
+    "target": ("str", REQUIRED),                # "robot N" or "plant"
+    "kind": ("choice:kill,stop,restart", REQUIRED),   # SIGKILL | SIGSTOP..SIGCONT | SIGKILL, start again
+    "at": ("float0", REQUIRED),                 # scenario s (< [scenario] duration)
+    "duration": ("float+", None),               # s, stop / restart only (required there)
+}
 ARRAYS = {"robots": ROBOT_KEYS, "obstacles": OBSTACLE_KEYS, "outages": OUTAGE_KEYS,
-          "can_faults": CAN_FAULT_KEYS}
+          "can_faults": CAN_FAULT_KEYS, "process_faults": PROCESS_FAULT_KEYS}
+
+
+def process_fault_robot(target: str) -> int | None:
+    """The robot id of a [[process_faults]] target ("robot 2" -> 2, "plant" -> None);
+    ValueError if it is neither form."""
+    t = target.strip()
+    if t == "plant":
+        return None
+    m = re.fullmatch(r"robot\s*(\d+)", t)
+    if not m:
+        raise ValueError(t)
+    return int(m.group(1))
 
 
 # --- typed result -------------------------------------------------------------------------
@@ -339,6 +358,30 @@ def parse(data: dict[str, Any], path: str = "<scenario>") -> Scenario:
     for i, f in enumerate(arrays["can_faults"]):
         if f["robot"] not in by_id:
             raise err(f"can_faults[{i}].robot", f"robot {f['robot']} does not exist")
+    duration = sections["scenario"]["duration"]
+    for i, f in enumerate(arrays["process_faults"]):
+        where = f"process_faults[{i}]"
+        try:
+            rid = process_fault_robot(f["target"])
+        except ValueError:
+            raise err(f"{where}.target", f'expected "robot N" or "plant", got {f["target"]!r}') from None
+        if rid is not None and rid not in by_id:
+            raise err(f"{where}.target", f"no robot {rid}")
+        f["target"] = "plant" if rid is None else f"robot {rid}"
+        if f["at"] >= duration:
+            raise err(f"{where}.at", f"expected a time < the scenario duration {duration:g} s, "
+                      f"got {f['at']:g}")
+        if f["kind"] == "kill" and f["duration"] is not None:
+            raise err(f"{where}.duration", 'only kind = "stop" or "restart" has a duration')
+        if f["kind"] != "kill" and f["duration"] is None:
+            raise err(f"{where}.duration", f'missing required key for kind = "{f["kind"]}"')
+    busy: dict[str, tuple[int, float]] = {}     # target -> (index, end of its last fault)
+    for i, f in sorted(enumerate(arrays["process_faults"]), key=lambda x: (x[1]["at"], x[0])):
+        j, until = busy.get(f["target"], (None, -math.inf))
+        if f["at"] < until:
+            raise err(f"process_faults[{i}].at", f"{f['target']} is still under process_faults[{j}] "
+                      f"(until {'the end' if math.isinf(until) else f'{until:g} s'}), got {f['at']:g}")
+        busy[f["target"]] = (i, math.inf if f["kind"] == "kill" else f["at"] + f["duration"])
     obstacles = tuple(ObstacleSpec(**o) for o in arrays["obstacles"])
     body = sections["robot"]["body_radius"]
     for i, r in enumerate(robots):

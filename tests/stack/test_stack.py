@@ -232,7 +232,7 @@ def test_a_dead_robot_fails_the_run_with_its_log(procs, tmp_path):
     out = tmp_path / "run"
     procs.watch(out)
     p = procs.start(formation_cmd("launch", "scenarios/paper-static.toml", "--out", out,
-                                  "--speed", SPEED, "--no-figures"))
+                                  "--speed", SPEED, "--no-figures", "--on-exit", "stop"))
     p.wait_line(lambda l: "processes ready" in l, timeout=90)
     info = json.loads((out / "processes.json").read_text())["processes"]
     victim = next(q for q in info if q["role"] == "robot" and q["robot"] == 2)
