@@ -68,14 +68,17 @@ class PoseFilter:
             self.theta = wrap(self.theta + dtheta)
         self.v, self.w = v, w
 
-    def extrapolated(self, dt: float) -> tuple[float, float, float]:
-        """The pose dt s ahead (dt < 0: back) at the current v, w, for a sample older
-        (or newer) than the tick."""
+    def extrapolated(self, dt: float, v: float | None = None,
+                     w: float | None = None) -> tuple[float, float, float]:
+        """The pose dt s ahead (dt < 0: back) at the current v, w (or the given mean
+        ones), for a sample older (or newer) than the tick."""
         if dt == 0.0:
             return self.x, self.y, self.theta
-        thm = self.theta + 0.5 * self.w * dt
-        return (self.x + self.v * dt * math.cos(thm), self.y + self.v * dt * math.sin(thm),
-                wrap(self.theta + self.w * dt))
+        v = self.v if v is None else v
+        w = self.w if w is None else w
+        thm = self.theta + 0.5 * w * dt
+        return (self.x + v * dt * math.cos(thm), self.y + v * dt * math.sin(thm),
+                wrap(self.theta + w * dt))
 
     def correct(self, x: float, y: float, theta: float) -> None:
         """Blend in one localisation fix."""

@@ -337,7 +337,15 @@ class Robot:
         else:
             self.counters["stale_fix_ticks"] += 1
         lag = t - self.sample_t if self.sample_t is not None else 0.0
-        x, y, th = f.extrapolated(lag)
+        if self.vel_pred.stale >= 2 and lag > 0.0:
+            # no encoders for a while (feedback silent, the robot braking): the mean of the
+            # last measured and the torque-predicted (v, w), exact for a constant
+            # deceleration; at the last measured speed the pose ran on and snapped back
+            # when the fixes returned
+            v_p, w_p = self.vel_pred.at(t)
+            x, y, th = f.extrapolated(lag, 0.5 * (f.v + v_p), 0.5 * (f.w + w_p))
+        else:
+            x, y, th = f.extrapolated(lag)
         return State(x, y, th, f.v, f.w)
 
     def publish_pose(self, now: float, own: State) -> None:

@@ -71,6 +71,10 @@ duration = {corrupt_for}
         assert r["rejoin"] <= 8.0
     assert res[2]["counters"]["can_fault_rx_silent"] > 0
     assert res[3]["counters"]["can_fault_rx_corrupt"] == res[3]["counters"]["rej_fix_wrong_crc"] > 0
+    # a held robot publishes where its brake put it: when its fixes return its pose does
+    # not jump, so no other robot takes a genuine pose of it for implausible
+    for rid in s.ids:
+        assert not s.timing(f"robot{rid}")["counters"].get("rej_neighbour_pose_implausible"), rid
     assert sf["collisions"] == 0
 
 
