@@ -21,6 +21,38 @@ class UsageError(Exception):
 
 
 EXIT_SAFETY = 3
+MAX_ROBOT_TICKS = 20_000_000     # records of a run: ~100 bytes per robot and tick, ~2 GB
+MAX_SPEED = 10.0                 # a 100 Hz tick is then 1 ms of wall time
+
+
+def output_dir(arg: str | None, default: Path) -> Path:
+    """The --out directory, created; a path that is a file or cannot be created is a
+    one-line UsageError (before any work is done)."""
+    out = Path(arg) if arg else default
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".formation-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise UsageError(f"--out {out}: cannot write there ({e.strerror or e})") from None
+    return out
+
+
+def check_size(scn, speed: float | None = None) -> None:
+    """Refuse, in one line, a run whose records would not fit in memory or whose clock
+    speed the control loop cannot honour."""
+    ticks = scn.duration * scn.control["rate_hz"] * len(scn.robots)
+    if ticks > MAX_ROBOT_TICKS:
+        raise UsageError(f"{scn.path}: duration {scn.duration:g} s x {len(scn.robots)} robots at "
+                         f"{scn.control['rate_hz']:g} Hz is {ticks:.3g} robot-ticks of records; "
+                         f"at most {MAX_ROBOT_TICKS:.0e} (shorten [scenario] duration)")
+    if speed is not None and speed > MAX_SPEED:
+        wall_us = 1e6 / scn.control["rate_hz"] / speed
+        raise UsageError(f"--speed {speed:g}: a control tick would be {wall_us:.3g} us of wall "
+                         f"time, which no process loop honours; at most {MAX_SPEED:g}")
 
 
 def safety_exit(prog: str, metrics: dict) -> int:
@@ -44,8 +76,8 @@ def cmd_simulate(args) -> int:
     from .report import summary_table, write_metrics_json, write_trajectory_csv
 
     scn = load(args.scenario)
-    out = Path(args.out) if args.out else _default_out(scn)
-    out.mkdir(parents=True, exist_ok=True)
+    check_size(scn)
+    out = output_dir(args.out, _default_out(scn))
     print(f"formation simulate: {scn.name} ({len(scn.robots)} robots, "
           f"{len(scn.obstacles)} obstacles) -> {out}", file=sys.stderr)
     result = sim.run(scn, progress=not args.quiet)

@@ -1163,11 +1163,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from .cli import UsageError
+    from .cli import UsageError, check_size, output_dir
     if not (args.speed > 0 and math.isfinite(args.speed)):
         raise UsageError(f"--speed must be a number > 0, got {args.speed}")
     scn = load(args.scenario)
-    out = Path(args.out) if args.out else Path("results") / f"{scn.name}-launch"
+    check_size(scn, args.speed)
+    out = output_dir(args.out, Path("results") / f"{scn.name}-launch")
     return launch(args.scenario, out, speed=args.speed, router=args.router,
                   can_interface=args.can_interface, figures=not args.no_figures, quiet=args.quiet,
                   realtime=not args.no_realtime, on_exit=args.on_exit)
