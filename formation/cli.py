@@ -112,7 +112,7 @@ _EXTRA_COMMANDS: list = []
 
 def _register_optional() -> None:
     for mod in ("formation.sweep", "formation.campaign", "formation.launch", "agents.robot",
-                "plant.process", "formation.animate"):
+                "plant.process", "formation.animate", "formation.rebuild"):
         try:
             module = __import__(mod, fromlist=["register_cli"])
         except ImportError:

@@ -351,3 +351,31 @@ def test_progress_line_on_a_terminal_stream_without_a_terminal_stdout(tmp_path):
             os.dup2(fd, 1)
             os.close(fd)
     assert s.getvalue().startswith("\r[")
+
+
+@pytest.mark.parametrize("router", [False, True])
+def test_launcher_killed_leaves_no_process_and_report_rebuilds_the_run(procs, tmp_path, router):
+    """SIGKILL of the launcher mid-run (with and without a Zenoh router): every child,
+    the router included, ends (PR_SET_PDEATHSIG; SIGTERM makes them write their records),
+    and `formation report DIR` rebuilds metrics.json with collisions and per-robot figures,
+    marked incomplete."""
+    scn = scenario(tmp_path, duration=20.0, name="launcher-kill")
+    p, out = _launch(procs, tmp_path, scn, *(["--router"] if router else []))
+    _progress_past(p, 4.0, timeout=90)
+    pids = _pids(out)
+    os.kill(p.pid, signal.SIGKILL)
+    deadline = time.monotonic() + 10.0
+    while _left(out) and time.monotonic() < deadline:
+        time.sleep(0.05)                  # bounded wait for the children's own exit
+    assert not _left(out), _left(out)
+    assert not (out / "metrics.json").exists()
+    r = procs.start(formation_cmd("report", out, "--no-figures"))
+    rc = r.wait(timeout=60)
+    m = _metrics(out)
+    print(f"\nlauncher SIGKILL (router {router}): {len(pids)} children gone; report rc {rc}, "
+          f"sim_time {m['sim_time']:.2f}, collisions {m['collisions']}, complete {m['complete']} "
+          f"({m['incomplete_reason']})")
+    assert rc in (0, 3)
+    assert m["complete"] is False and "report" in m["incomplete_reason"]
+    assert m["sim_time"] >= 4.0 and set(m["robots"]) == {"1", "2", "3"}
+    assert m["collisions"] == 0 and m["robots"]["2"]["formation_error_rms"] is not None
