@@ -46,6 +46,7 @@ from formation.core.dynamics import body_velocity
 from formation.core.leader_estimate import LeaderEstimate
 from formation.core.params import RobotParams
 from formation.scenario import ScenarioError, load
+from formation.core.planner import HEARD_WITHIN
 from protocol import can_codec as cc
 from protocol import keys
 from protocol.bus import send_burst
@@ -69,6 +70,7 @@ POSE_TIMEOUT_TICKS = 10     # E2E timeout of the localisation fix, in control pe
 # robot every few runs (3 lost-lost-wrong runs in a row reach the 10-tick timeout).
 POSE_MAX_DELTA = POSE_TIMEOUT_TICKS
 FATAL_AXIS_ERRORS = cc.AXIS_ERROR_ESTOP_REQUESTED
+HALTED_MODES = ("overload", "halted", "fault", "stopping")   # a leader does not wait for these
 ENCODER_JUMP = 0.5          # m or rad of wheel travel between two bursts: not motion, a reset
 MODE_CODES = {"arming": 0, "run": 1, "hold": 2, "done": 3, "fault": 4, "stopping": 5,
               "overload": 6, "halted": 7}
@@ -348,6 +350,20 @@ class Robot:
             x, y, th = f.extrapolated(lag)
         return State(x, y, th, f.v, f.w)
 
+    def followers_heard(self, now: float) -> dict[int, State] | None:
+        """A leader's direct followers it hears from and that are running (their newest
+        pose at most HEARD_WITHIN old, not halted): the ones it waits for if they fall
+        behind (formation.core.planner).  A dead or frozen follower is not waited for."""
+        slots = self.agent.follower_slots
+        if not slots or self.agent.role != "leader":
+            return None
+        out = {}
+        for rid in slots:
+            p = self.poses.get(rid)
+            if p is not None and now - p.stamp <= HEARD_WITHIN and p.mode not in HALTED_MODES:
+                out[rid] = State(p.x, p.y, p.theta, p.v, p.w)
+        return out
+
     def publish_pose(self, now: float, own: State) -> None:
         # seq: the clock-grid tick index of the put (at least +1), so it stays monotone
         # across a restart of this process: a follower's leader estimate drops a seq not
@@ -615,7 +631,8 @@ class Robot:
                              np.asarray(w_.radii, float), np.asarray(w_.velocities, float).reshape(-1, 2))
                 others = [p for rid, p in self.poses.items() if rid != self.rid]
                 neighbours = neighbour_positions(others, now)
-                cmd = self.agent.step(t, own, leader, obstacles, neighbours)
+                cmd = self.agent.step(t, own, leader, obstacles, neighbours,
+                                      self.followers_heard(now))
                 self.send_torque(cmd.tau_right, cmd.tau_left)
                 self.vel_pred.commanded(cmd.tau_right, cmd.tau_left, t)
                 # a follower without a usable leader runs the core's controlled stop

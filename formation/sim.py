@@ -24,6 +24,7 @@ import numpy as np
 
 from .core.agent import Agent, State
 from .core.dynamics import Plant, watchdog_brake, wheel_speeds
+from .core.planner import HEARD_WITHIN
 from .core.leader_estimate import LeaderEstimate, PoseLimits
 from .core.link import Link, LinkSpec, link_seed
 from .core.slot import SENSE_RANGE
@@ -139,7 +140,11 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
                 continue
             ran[i] = True
             last_run[i] = t
-            cmd = agent.step(t, states[i], leader, obstacles, neighbours[i])
+            fl = None
+            if agent.follower_slots and agent.role == "leader":   # the ones it hears from
+                fl = {f: states[index[f]] for f in agent.follower_slots
+                      if t - last_run[index[f]] <= HEARD_WITHIN and agents[f].halted is None}
+            cmd = agent.step(t, states[i], leader, obstacles, neighbours[i], fl)
             ref = cmd.ref
             out[i] = (cmd.tau_right, cmd.tau_left, ref.x, ref.y, ref.theta, cmd.s1, cmd.s2)
             all_done &= cmd.done

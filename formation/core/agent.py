@@ -32,7 +32,7 @@ from .params import RobotParams
 from .planner import LeaderPlanner
 from .safe_stop import SafeStop
 from .sliding_mode import SlidingModeController
-from .slot import FollowerPlanner
+from .slot import FollowerPlanner, slot_point
 
 REST_SPEED = 0.02        # m/s and rad/s below which a robot counts as at rest
 SLOT_TOLERANCE = 0.1     # m, a follower this close to its slot (and at rest) is done
@@ -109,6 +109,8 @@ class Agent:
         self.overload = OverloadMonitor(self.T, cap=RESUME_TICKS)
         self.halted: str | None = None     # why the agent brakes to rest for good
         self.resumes = 0                   # steps that restarted after a gap
+        self.follower_slots: dict[int, tuple[float, float]] = {}   # id -> (l, psi), direct
+        self.castor = params.castor_offset
 
     @classmethod
     def from_scenario(cls, scn, robot_id: int) -> "Agent":
@@ -118,9 +120,23 @@ class Agent:
         offsets = formation_offsets(scn, spec.id)
         lateral = max((abs(dy) for _, dy in offsets), default=0.0)
         reach = max((math.hypot(dx, dy) for dx, dy in offsets), default=0.0)
-        return cls(spec, RobotParams.nominal(scn), scn.control, scn.planner, scn.follower,
-                   leader_clearance=lateral if spec.role == "leader" else 0.0,
-                   leader_reach=reach, limits=role_limits(scn, spec.role))
+        agent = cls(spec, RobotParams.nominal(scn), scn.control, scn.planner, scn.follower,
+                    leader_clearance=lateral if spec.role == "leader" else 0.0,
+                    leader_reach=reach, limits=role_limits(scn, spec.role))
+        agent.follower_slots = {r.id: (r.separation, r.bearing) for r in scn.robots
+                                if r.role == "follower" and r.leader == spec.id}
+        return agent
+
+    def follower_lag(self, own: State, followers) -> float:
+        """The largest distance of a direct follower (``followers``: id -> State, only
+        the ones heard from and running) from its slot of our pose (eq. 22)."""
+        lag = 0.0
+        for rid, f in followers.items():
+            ls = self.follower_slots.get(rid)
+            if ls is not None and f is not None:
+                sx, sy = slot_point(own.x, own.y, own.theta, ls[0], ls[1], self.castor)
+                lag = max(lag, math.hypot(f.x - sx, f.y - sy))
+        return lag
 
     def resume(self, own: State) -> None:
         """Restart after a gap: the reference from the robot's own state, the
@@ -140,9 +156,11 @@ class Agent:
         return Command(tr, tl, State(own.x, own.y, own.theta, 0.0, 0.0), 0.0, 0.0, False)
 
     def step(self, t: float, own: State, leader: State | None = None,
-             obstacles=None, neighbours=None) -> Command:
+             obstacles=None, neighbours=None, followers=None) -> Command:
         """One control tick at time t.  A follower given ``leader=None`` (lost or stale)
-        brings its reference to a controlled stop and rejoins once a leader is given."""
+        brings its reference to a controlled stop and rejoins once a leader is given.  A leader
+        given ``followers`` (id -> State of its direct followers that are running) waits for
+        one that fell behind its slot (formation.core.planner WAIT_FROM)."""
         dt = 0.0 if self.last_t is None else max(0.0, t - self.last_t)
         self.last_t = t
         if self.halted is None:
@@ -158,7 +176,8 @@ class Agent:
         x, y, th, v, w = own
         planner = self.planner
         if self.role == "leader":
-            xr, yr, thr, vr, wr = planner.step(obstacles, dt, neighbours)
+            lag = self.follower_lag(own, followers) if followers else 0.0
+            xr, yr, thr, vr, wr = planner.step(obstacles, dt, neighbours, lag)
             done = (planner.arrived and abs(v) < REST_SPEED and abs(w) < REST_SPEED
                     and math.hypot(x - planner.gx, y - planner.gy) <= self.goal_tolerance)
         else:

@@ -14,7 +14,12 @@ reference like a unicycle; the result is the leader's reference (x, y, theta, v,
   held until it has left all of them -- so the robot walks round a wall instead of
   stalling in the local minimum in front of it;
 * eq. (11): v = k_p (u . heading), w = k_theta (atan2(u) - theta), clipped to the
-  speed and turn-rate limits and rate-limited (max_accel, angular acceleration).
+  speed and turn-rate limits and rate-limited (max_accel, angular acceleration);
+* the leader waits for its followers: with ``lag`` the largest distance of a direct
+  follower from its slot, the forward speed is scaled by 1 - (lag - WAIT_FROM) / WAIT_SPAN
+  (clipped to [0, 1]), so a follower that fell behind (a leader-pose outage, a freeze)
+  catches up instead of chasing a leader that drives on.  WAIT_FROM is above what
+  dodging a moving obstacle takes (0.92 m in paper-dynamic-fast).
 """
 from __future__ import annotations
 
@@ -27,6 +32,9 @@ from .world import obstacle_rows
 HORIZON = 3.0            # s, look-ahead for moving obstacles
 ANGULAR_ACCEL = 2.0      # rad/s^2, reference angular-acceleration limit
 SLOT_SPEED_SHARE = 0.6   # share of the followers' top speed a turning leader may ask of a slot
+WAIT_FROM = 1.0          # m: a follower this far from its slot starts to slow the leader
+WAIT_SPAN = 1.0          # m more and the leader stops for it
+HEARD_WITHIN = 0.5       # s: only a follower heard from this recently is waited for
 
 
 class LeaderPlanner:
@@ -121,7 +129,7 @@ class LeaderPlanner:
         scale = c["max_speed"] / max(norm, 1.0)
         return fx * scale, fy * scale
 
-    def step(self, obstacles, dt: float, neighbours=None):
+    def step(self, obstacles, dt: float, neighbours=None, lag: float = 0.0):
         """Advance the reference by dt; returns (x, y, theta, v, w).
 
         ``neighbours`` ((K, 2) xy of the other robots): the forward speed is capped by
@@ -139,6 +147,8 @@ class LeaderPlanner:
             speed = math.hypot(ux, uy)
             w_des = c["k_theta"] * wrap(math.atan2(uy, ux) - self.theta) if speed > 1e-6 else 0.0
             v_des = min(c["max_speed"], max(0.0, v_des))
+            if lag > WAIT_FROM:                # wait for a follower that fell behind
+                v_des *= max(0.0, 1.0 - (lag - WAIT_FROM) / WAIT_SPAN)
             if neighbours is not None and len(neighbours):
                 near = robots_near(self.x, self.y, neighbours, self.body, self.robot_margin)
                 if near:

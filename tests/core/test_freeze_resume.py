@@ -102,3 +102,36 @@ def test_outside_its_envelope_a_robot_halts_and_brakes_to_rest():
     far.step(0.0, State(5.0, 3.0, math.pi / 4), leader, obstacles, np.zeros((0, 2)))
     far.step(0.01, State(7.0, 3.0, math.pi / 4), leader, obstacles, np.zeros((0, 2)))
     assert far.halted and "from its reference" in far.halted
+
+
+def test_a_leader_waits_for_a_follower_that_fell_behind():
+    """A 9.5 s leader-pose outage of follower 2 (campaign seed 0, run 152): it stops, the
+    leader drives on 4.7 m; without waiting the follower needed 10.7 s to be back in its
+    slot (it closes at 1.0 - 0.5 m/s).  The leader now slows once a follower is 1 m from
+    its slot and stops at 2 m."""
+    import dataclasses
+    scn = dataclasses.replace(PAPER, extra={**PAPER.extra, "outages": (
+        {"robot": 2, "start": 43.41, "duration": 9.49},)})
+    r = sim.run(scn)
+    m = compute_metrics(scn, r.cols, r.wall_time)
+    g = grid_from_rows(r.cols, [1, 2, 3])
+    e = formation_errors(scn, g)[2]
+    end = 43.41 + 9.49
+    back = np.nonzero((g.t >= end) & (e < 0.1))[0]
+    assert m["collisions"] == 0 and m["envelope_violations"] == 0
+    assert e[(g.t > 43.0) & (g.t < end)].max() <= 2.2          # the leader waited
+    assert len(back) and g.t[back[0]] - end <= 7.0
+    assert m["robots"]["1"]["reached_goal"]
+
+
+def test_a_leader_does_not_wait_for_a_follower_it_does_not_hear():
+    ag = Agent.from_scenario(PAPER, 1)
+    obstacles = (np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)))
+    own = State(5.0, 5.0, math.pi / 4, 0.0, 0.0)
+    far = State(0.0, 0.0, 0.0)                                   # 5 m from its slot
+    waiting, free = Agent.from_scenario(PAPER, 1), Agent.from_scenario(PAPER, 1)
+    for k in range(100):                                         # 1 s (own stays put)
+        a = waiting.step(k * 0.01, own, None, obstacles, np.zeros((0, 2)), {2: far})
+        b = free.step(k * 0.01, own, None, obstacles, np.zeros((0, 2)), {})
+    assert a.ref.v == 0.0 and b.ref.v > 0.3 and not (waiting.halted or free.halted)
+    assert ag.follower_lag(own, {2: far}) > 4.0 and ag.follower_lag(own, {}) == 0.0
