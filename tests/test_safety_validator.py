@@ -7,8 +7,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from formation import sim
 from formation.core.dynamics import BRAKE_FULL_SPEED, watchdog_brake
 from formation.metrics import compute_metrics, safety_failures
@@ -93,6 +91,7 @@ def test_campaign_runs_seeded_plans_and_writes_json(tmp_path):
     assert "class" in r.stdout and "all" in r.stdout
     again = _cli("campaign", str(PAPER), "--runs", "4", "--seed", "5", "--only", "2",
                  "--out", str(tmp_path / "again"))
+    assert again.returncode in (0, 3), again.stderr
     one = json.loads((tmp_path / "again" / "campaign.json").read_text())["runs"][0]
     assert one["plan"] == data["runs"][2]["plan"]      # a run repeats alone
     assert one["worst_limit_ratio"] == data["runs"][2]["worst_limit_ratio"]
