@@ -16,8 +16,8 @@ reference like a unicycle; the result is the leader's reference (x, y, theta, v,
 * eq. (11): v = k_p (u . heading), w = k_theta (atan2(u) - theta), clipped to the
   speed and turn-rate limits and rate-limited (max_accel, angular acceleration);
 * the leader waits for its followers: with ``lag`` the largest distance of a direct
-  follower from its slot, the forward speed is scaled by 1 - (lag - WAIT_FROM) / WAIT_SPAN
-  (clipped to [0, 1]), so a follower that fell behind (a leader-pose outage, a freeze)
+  follower from its slot, the forward speed and the turn rate are scaled by
+  1 - (lag - WAIT_FROM) / WAIT_SPAN (clipped to [0, 1]), so a follower that fell behind (a leader-pose outage, a freeze)
   catches up instead of chasing a leader that drives on.  WAIT_FROM is above what
   dodging a moving obstacle takes (0.92 m in paper-dynamic-fast).
 """
@@ -147,8 +147,10 @@ class LeaderPlanner:
             speed = math.hypot(ux, uy)
             w_des = c["k_theta"] * wrap(math.atan2(uy, ux) - self.theta) if speed > 1e-6 else 0.0
             v_des = min(c["max_speed"], max(0.0, v_des))
-            if lag > WAIT_FROM:                # wait for a follower that fell behind
-                v_des *= max(0.0, 1.0 - (lag - WAIT_FROM) / WAIT_SPAN)
+            if lag > WAIT_FROM:                # wait for a follower that fell behind; a
+                wait = max(0.0, 1.0 - (lag - WAIT_FROM) / WAIT_SPAN)   # turn moves the slots too
+                v_des *= wait
+                w_des *= wait
             if neighbours is not None and len(neighbours):
                 near = robots_near(self.x, self.y, neighbours, self.body, self.robot_margin)
                 if near:
