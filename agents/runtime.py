@@ -177,23 +177,30 @@ def make_clock(args):
 
 
 class StopFlag:
-    """Set by SIGINT/SIGTERM; the loops poll it (no exception in the middle of a tick)."""
+    """Set by SIGINT/SIGTERM; the loops poll it (no exception in the middle of a tick).
+
+    The signal handler only assigns attributes: a handler runs between two bytecodes of
+    the main thread, and one that took a lock (threading.Event.set does) deadlocks when
+    a second signal lands while the first handler holds it.  That left a robot hanging
+    for good when the launcher's SIGINT and the parent-death SIGTERM came together."""
 
     def __init__(self) -> None:
         self.event = threading.Event()
         self.signal: int | None = None
+        self.signalled = False
+
+    def handler(self, signum, _frame=None) -> None:
+        if self.signal is None:
+            self.signal = signum
+        self.signalled = True
 
     def install(self) -> "StopFlag":
-        def handler(signum, _frame):
-            if self.signal is None:
-                self.signal = signum
-            self.event.set()
-        signal.signal(signal.SIGINT, handler)
-        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, self.handler)
+        signal.signal(signal.SIGTERM, self.handler)
         return self
 
     def __call__(self) -> bool:
-        return self.event.is_set()
+        return self.signalled or self.event.is_set()
 
     def set(self) -> None:
         self.event.set()

@@ -271,6 +271,10 @@ def run(args) -> int:
         if bad:
             raise UsageError(f"--classes: unknown {bad[0]!r} (known: {', '.join(classes)})")
         classes = wanted
+    if args.duration is not None:          # plans are drawn inside the run that happens
+        if not args.duration > 0:
+            raise UsageError("--duration must be > 0")
+        scn = replace(scn, duration=float(args.duration))
     out = Path(args.out) if args.out else Path("results") / f"campaign-{scn.name}"
     out.mkdir(parents=True, exist_ok=True)
     runs = [args.only] if args.only is not None else range(args.runs)
@@ -325,7 +329,8 @@ def register_cli(sub) -> None:
                    help="run the process-level fault classes through formation launch")
     p.add_argument("--classes", help="comma-separated fault classes to draw from")
     p.add_argument("--only", type=int, help="run only this run index (to repeat a failure)")
-    p.add_argument("--duration", type=float, help="override the scenario duration (launch)")
+    p.add_argument("--duration", type=float,
+                   help="override the scenario duration (launch; faults are drawn inside it)")
     p.add_argument("--speed", type=float, default=None, help="launch clock speed (default 1)")
     p.add_argument("--workers", type=int, default=max(1, min(2, os.cpu_count() or 1)),
                    help="simulator runs in parallel (default 2)")
