@@ -22,12 +22,17 @@ REF_STEP_S = 9.8e-6       # calibrate() of paper-static on that machine (2026-12
 HEADROOM = 0.8            # share of the cores a team may plan to use
 
 
-def calibrate(scn, steps: int = 300) -> float:
-    """Seconds per Agent.step of the scenario's first follower (or leader), here."""
+def calibrate(scn=None, steps: int = 300) -> float:
+    """Seconds per Agent.step of paper-static's follower 2, here: always the same
+    workload (a scenario's own step costs differ with its formation), so the ratio to
+    REF_STEP_S is the machine's speed alone."""
     import numpy as np
 
     from .core.agent import Agent, State
-    spec = next((r for r in scn.robots if r.role == "follower"), scn.robots[0])
+    from .scenario import load
+    from pathlib import Path
+    scn = load(Path(__file__).resolve().parents[1] / "scenarios" / "paper-static.toml")
+    spec = scn.robot_by_id(2)
     ag = Agent.from_scenario(scn, spec.id)
     lead = scn.robot_by_id(spec.leader).start if spec.role == "follower" else None
     obstacles = (np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)))

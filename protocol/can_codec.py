@@ -282,7 +282,10 @@ class Layout:
             if not isinstance(value, (int, float)):
                 raise TypeError(f"{name}: {type(value).__name__} is not a number")
             if (lo is not None and value < lo) or (hi is not None and value > hi):
-                raise EncodeError(f"{self.name}.{name} = {value!r} outside its DBC range")
+                # at the range's edge cantools' rule depends on the signal (a value with
+                # choices is checked after rounding): out-of-range input is rare, so it
+                # decides, and both codecs accept and refuse the same values
+                return reference_encode(self.name, values)
             r = conv.numeric_scaled_to_raw(value)
             if flt:
                 r = int.from_bytes(flt.pack(r), "little")
