@@ -89,23 +89,17 @@ def _scenario_dirs() -> list[Path]:
 
 
 def _by_name(name: str) -> Scenario | None:
-    for d in _scenario_dirs():
-        p = d / f"{name}.toml"
-        if p.is_file():
-            try:
-                scn = load(p)
-            except ScenarioError:
-                continue
-            if scn.name == name:
-                return scn
-    for d in _scenario_dirs():
-        for p in sorted(d.glob("*.toml")):
-            try:
-                scn = load(p)
-            except ScenarioError:
-                continue
-            if scn.name == name:
-                return scn
+    dirs = _scenario_dirs()
+    named = [d / f"{name}.toml" for d in dirs]              # scenarios/<name>.toml first
+    for p in named + [p for d in dirs for p in sorted(d.glob("*.toml"))]:
+        if not p.is_file():
+            continue
+        try:
+            scn = load(p)
+        except ScenarioError:
+            continue
+        if scn.name == name:
+            return scn
     return None
 
 

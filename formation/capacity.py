@@ -22,7 +22,7 @@ REF_STEP_S = 9.8e-6       # calibrate() of paper-static on that machine (2026-12
 HEADROOM = 0.8            # share of the cores a team may plan to use
 
 
-def calibrate(scn=None, steps: int = 300) -> float:
+def calibrate(steps: int = 300) -> float:
     """Seconds per Agent.step of paper-static's follower 2, here: always the same
     workload (a scenario's own step costs differ with its formation), so the ratio to
     REF_STEP_S is the machine's speed alone."""
@@ -51,7 +51,7 @@ def calibrate(scn=None, steps: int = 300) -> float:
 def estimate(scn, speed: float, step_s: float | None = None) -> dict:
     """Estimated CPU use of the plant and the team (cores), against the cores here."""
     n = len(scn.robots)
-    factor = (calibrate(scn) if step_s is None else step_s) / REF_STEP_S
+    factor = (calibrate() if step_s is None else step_s) / REF_STEP_S
     rate = scn.control["rate_hz"] / 100.0
     robot = speed * rate * factor * (BASE + PER_ROBOT * n)
     plant = speed * rate * factor * (PLANT_BASE + PLANT_PER_ROBOT * n)
