@@ -19,8 +19,15 @@ Life cycle
    of tick k): read the newest CAN feedback, estimate (odometry + fix), Agent.step, two
    Set_Input_Torque frames, one Zenoh pose put.
 3. on SIGINT/SIGTERM, or a fault (estop, fatal axis error): zero torque and IDLE to both
-   axes; files are written at exit: ``robot<N>.npz`` (per-tick record) and
-   ``timing-robot<N>.json`` (loop statistics, leader-pose age, counters).
+   axes; files are written at exit: ``timing-robot<N>.json`` (loop statistics, leader-pose
+   age, counters) and ``robot<N>.npz`` (the per-tick record, a derived copy for older
+   tools and benchmarks).
+
+Records are streamed while the loop runs (protocol.records): every tick's estimate,
+reference and control message goes to ``robot<N>.mcap`` at the end of the tick (after
+the torque frames and the pose put), loop-timing samples and ``/status`` as they come;
+the file is flushed every FLUSH_EVERY wall s, so a SIGKILL loses at most that.  A
+restarted robot writes the next segment (``robot<N>.1.mcap``).
 
 A watchdog trip of an axis is re-armed (clear errors, closed loop) and counted; a stale
 localisation fix (E2E timeout) holds the robot (zero torque) until fixes are back; a
@@ -49,6 +56,7 @@ from formation.scenario import ScenarioError, load
 from formation.core.planner import HEARD_WITHIN
 from protocol import can_codec as cc
 from protocol import keys
+from protocol import records
 from protocol.bus import send_burst
 from protocol.e2e import E2EReceiver, E2EStatus
 from protocol.fault_bus import FaultBus
@@ -86,7 +94,7 @@ class ArmError(RuntimeError):
 class Robot:
     def __init__(self, scn, robot_id: int, clock, bus, session, team: str,
                  out_dir: str | None, phase: float = PHASE, pose_gain: float = 0.02,
-                 stop=None):
+                 stop=None, stream: bool = True):
         self.scn = scn
         self.rid = robot_id
         self.spec = scn.robot_by_id(robot_id)
@@ -174,6 +182,20 @@ class Robot:
         self.leader_rx: list[tuple[int, float]] = []      # (seq, clock) our leader's poses arrived
         self.loop: FixedRateLoop | None = None
         self.exit_reason = "running"
+        self.recorder = None
+        self.loop_cpu = None
+        self.loop_sent = 0                # loop samples already in the stream
+        if self.out is not None and stream:
+            topics = {t: sch for t, sch in records.robot_topics(robot_id).items()
+                      if not t.endswith("/pose")}            # the true pose is the plant's
+            topics["/status"] = records.GLOBAL_TOPICS["/status"]
+            self.recorder = records.open_segment(self.out, f"robot{robot_id}", topics,
+                                                 metadata={"process": f"robot{robot_id}"})
+            self.topic = {n: f"/robot{robot_id}/{n}" for n in ("estimate", "reference",
+                                                              "control", "loop")}
+        self.slot = (None if self.leader_id is None else
+                     (self.spec.separation, self.spec.bearing,
+                      float(scn.robot.get("castor_offset", 0.0))))
         # subscribe last: a sample may arrive at once, and its callback (on Zenoh's thread)
         # uses the state above (a pose in the middle of __init__ once hit a missing attribute)
         self.sub_poses = session.declare_subscriber(keys.all_poses_key(team), self._on_pose)
@@ -394,6 +416,8 @@ class Robot:
                                        self.reason[:200], st, self.all_counters()).encode())
         except Exception:
             self.counters["zenoh_errors"] += 1
+        if self.loop is not None:
+            self.stream_status(now)
 
     def all_counters(self) -> dict[str, int]:
         """The loop's counters, per-kind rejects, leader link/estimate and CAN faults."""
@@ -573,6 +597,7 @@ class Robot:
             leader = None
             leader_why = ""
             lp = None
+            ferr = math.nan
             if leader_id is not None:
                 # the leader's poses (each its estimate at its tick) through the link into
                 # the core's leader estimate (seq order, prediction to our tick, staleness)
@@ -633,6 +658,12 @@ class Robot:
                 neighbours = neighbour_positions(others, now)
                 cmd = self.agent.step(t, own, leader, obstacles, neighbours,
                                       self.followers_heard(now))
+                if leader is not None:        # our own view of our slot error (eq. 22)
+                    sep, psi, d = self.slot
+                    ferr = math.hypot(own.x - leader.x + d * math.cos(leader.theta)
+                                      - sep * math.cos(psi + leader.theta),
+                                      own.y - leader.y + d * math.sin(leader.theta)
+                                      - sep * math.sin(psi + leader.theta))
                 self.send_torque(cmd.tau_right, cmd.tau_left)
                 self.vel_pred.commanded(cmd.tau_right, cmd.tau_left, t)
                 # a follower without a usable leader runs the core's controlled stop
@@ -666,13 +697,73 @@ class Robot:
                     or self.reason != last_reason:
                 self.publish_status(now)
                 last_mode, last_reason = self.mode, self.reason
+            if self.recorder is not None and k < self.n_rec:
+                self.stream_tick(k, ferr)
 
+        cpu0 = time.thread_time()
         try:
             loop.run(tick, self.stop)
         finally:
+            self.loop_cpu = time.thread_time() - cpu0     # the loop thread's own CPU
             gc.enable()
         if self.exit_reason == "running":
             self.exit_reason = "stopped"
+
+    # --- records ------------------------------------------------------------------------
+    def stream_tick(self, k: int, ferr: float) -> None:
+        """Tick k's row of the record into the stream (its three messages); every
+        FLUSH_EVERY the new loop samples and a flush."""
+        w, rec, top = self.recorder, self.rec, self.topic
+        t = k * self.T
+        ns = records.log_time(t)
+        xe, ye, the = rec["x_est"][k], rec["y_est"][k], rec["theta_est"][k]
+        w.write(top["estimate"], ns, records.pose_msg(ns, xe, ye, the))
+        xr = rec["x_ref"][k]
+        if xr == xr:                      # not NaN: this tick computed a reference
+            yr = rec["y_ref"][k]
+            w.write(top["reference"], ns, records.pose_msg(ns, xr, yr, rec["theta_ref"][k]))
+            terr = math.hypot(xr - xe, yr - ye)
+        else:
+            terr = math.nan
+        w.write(top["control"], ns, records.control_msg(
+            k, t, rec["tau_right"][k], rec["tau_left"][k], rec["s1"][k], rec["s2"][k],
+            rec["v_ref"][k], rec["w_ref"][k], rec["v_est"][k], rec["w_est"][k], ferr, terr,
+            rec["leader_age"][k] * 1e3, self.mode, rec["done"][k] == 1.0))
+        if w.due():
+            self.stream_loop(ns)
+            w.flush()
+
+    def stream_loop(self, ns: int) -> None:
+        """The loop samples since the last batch (one message: cheap per sample)."""
+        st = self.loop.stats if self.loop is not None else None
+        if st is None or st.n <= self.loop_sent:
+            return
+        a, b = self.loop_sent, st.n
+        self.recorder.write(self.topic["loop"], ns, records.json_msg(
+            {"first": a, "latency": st._lat[a:b].tolist(), "exec": st._exec[a:b].tolist(),
+             "wake": st._wake[a:b].tolist()}))
+        self.loop_sent = b
+
+    def stream_status(self, now: float) -> None:
+        if self.recorder is None or self.t0 is None or now < self.t0:
+            return
+        t = now - self.t0
+        stats = self.loop.stats if self.loop is not None else None
+        self.recorder.write("/status", records.log_time(t), records.json_msg(
+            {"process": f"robot{self.rid}", "t": t, "mode": self.mode, "reason": self.reason,
+             "overruns": stats.overruns if stats is not None else None,
+             "counters": self.all_counters()}))
+
+    def close_records(self) -> None:
+        if self.recorder is None:
+            return
+        try:
+            now = self.clock.now()
+            ns = records.log_time(now - self.t0) if self.t0 is not None else 0
+            self.stream_loop(ns)
+            self.stream_status(now)
+        finally:
+            self.recorder.close()
 
     # --- exit -----------------------------------------------------------------------------
     def timing(self) -> dict:
@@ -680,6 +771,9 @@ class Robot:
                "clock": self.clock.describe(), "rate_hz": self.rate,
                "phase_ms": self.clock.to_wall(self.phase) * 1e3,
                "exit": self.exit_reason, "counters": self.all_counters(),
+               "cpu_s": time.process_time(), "loop_cpu_s": self.loop_cpu,
+               "records": None if self.recorder is None else
+               {"messages": self.recorder.count, "file": self.recorder.path.name},
                "pose_rx": {s.value: n for s, n in self.pose_rx.counts.items()}}
         if self.loop is not None:
             out["loop"] = self.loop.stats.summary()
@@ -715,6 +809,10 @@ class Robot:
         except Exception:
             pass
         try:
+            self.close_records()
+        except Exception as e:             # the records must not keep the axes armed
+            runtime.log(f"robot{self.rid}", f"records: {e}")
+        try:
             self.write_files()
         finally:
             for ent in (self.token, self.leader_watch, self.sub_poses, self.sub_world):
@@ -745,6 +843,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--phase", type=float, default=None,
                     help="tick offset after the plant's sensor frames, fraction of the period "
                     f"(default {PHASE} + {PHASE_STAGGER} per leader-chain level)")
+    ap.add_argument("--no-records", action="store_true",
+                    help="do not stream the records to <out>/robot<N>.mcap (benchmarks.record_cost)")
     ap.add_argument("--pose-gain", type=float, default=0.02,
                     help="complementary-filter gain of the localisation fix when [plant] "
                     "pose_noise > 0 (noise-free fixes: set-membership, gain 1 beyond the band)")
@@ -776,7 +876,7 @@ def run(args) -> int:
         bus.shutdown()                    # a Zenoh option mistake stays a one-line error
         raise
     robot = Robot(scn, args.id, clock, bus, session, team, args.out, phase=args.phase,
-                  pose_gain=args.pose_gain, stop=stop)
+                  pose_gain=args.pose_gain, stop=stop, stream=not args.no_records)
     rc = 0
     try:
         robot.warm_up()

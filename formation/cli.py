@@ -84,6 +84,8 @@ def cmd_simulate(args) -> int:
     metrics = compute_metrics(scn, result.cols, result.wall_time)
     write_trajectory_csv(out / "trajectory.csv", result.cols)
     write_metrics_json(out / "metrics.json", metrics)
+    from .run_records import write_sim_mcap
+    write_sim_mcap(out, scn, result.cols, halted=result.halted)      # the run for Foxglove
     if not args.no_figures:
         write_figures(scn, result.cols, out, metrics=metrics)
     print(summary_table(metrics))
@@ -112,7 +114,7 @@ _EXTRA_COMMANDS: list = []
 
 def _register_optional() -> None:
     for mod in ("formation.sweep", "formation.campaign", "formation.launch", "agents.robot",
-                "plant.process", "formation.animate", "formation.rebuild"):
+                "plant.process", "formation.animate", "formation.rebuild", "formation.worlds"):
         try:
             module = __import__(mod, fromlist=["register_cli"])
         except ImportError:

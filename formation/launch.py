@@ -17,7 +17,12 @@ no truth comes: the plant is down), or once every robot has been done for
 not end it (the robots detect a dead leader or plant and make their safe stop): the exit
 is recorded, and the launcher exits 1 at the end with its last log lines;
 ``--on-exit stop`` stops everything at the first exit instead (and on a live process's
-token missing for LIVELINESS_GRACE s).  A lost token of a live process (e.g. frozen
+token missing for LIVELINESS_GRACE s).  ``--respawn [N]`` starts a robot or the plant
+that died unplanned (after the start) again after ``--respawn-delay`` wall s, at most N
+times per process, through the restart fault's code path (a robot joins from where it
+stands, the plant resumes from its checkpoint).  The rule: a respawned death still
+counts -- it is in ``launch.exits`` (``respawned: true``), metrics.json says
+``complete: false`` ("child died: robot3 (SIGKILL), respawned") and the exit status is 1.  A lost token of a live process (e.g. frozen
 longer than the 1 s Zenoh lease) is logged once, and once more when it is back.  Without
 a robot process left, without the Zenoh router, or after a death before the start (the
 plant starts the clock only once every robot is there), the run stops.
@@ -37,19 +42,21 @@ gets PR_SET_PDEATHSIG so none outlives a killed launcher.
 
 DIR receives: ``processes.json`` (as soon as the processes start), ``logs/*.log``,
 ``can-robot<N>.log`` (candump format, python-can's logger, one per channel, written by
-a passive listener in the launcher), per-process ``timing-*.json`` and records
-(``plant.npz``, ``robot<N>.npz``), and, merged by control tick, ``trajectory.csv`` and
+a passive listener in the launcher), per-process ``timing-*.json``, the records each
+process streams while it runs (``plant.mcap``, ``robot<N>.mcap``, restarts in further
+segments; protocol.records) and their ``.npz`` copies written at exit, ``run.mcap``
+(every segment merged, plus ``/faults``), and, merged by control tick, ``trajectory.csv`` and
 ``metrics.json`` with the schema of ``formation simulate`` plus a ``launch`` key (loop
 timing, overruns, leader-pose age, ``events``: liveliness lost/back, exits, faults, each
 ``{"t", "what", "process", "pid"}``; ``exits``: the unplanned ones), ``faults`` (one
 entry per [[process_faults]] entry: kind, target, at, applied_at, ended_at, pid and per
 follower ``back_in_slot_after``), ``complete`` and ``incomplete_reason``; the same
-figures and ``loop_timing.png``.  The merge rests on the plant's truth: a robot killed
-for good has no record (robots write theirs at exit), its reference columns are NaN;
-a restarted robot's or plant's record is the second process's (it overwrites the
-first's file; a SIGKILLed process writes none), so it starts at the restart.  The
-plant's truth samples the launcher received (10 Hz) go to ``truth-launcher.npz``; the
-merge fills the ticks plant.npz lacks from them (``launch.truth_filled_ticks``).
+figures and ``loop_timing.png``.  The merge (records read by formation.run_records)
+rests on the plant's truth: a robot killed for good has its stream up to within a flush
+period (0.5 s) of the kill, its reference columns are NaN after it; a restarted robot's
+or plant's record is its segments in order.  The plant's truth samples the launcher
+received (10 Hz) go to ``truth-launcher.npz``; the merge fills the ticks no plant stream
+holds from them (``launch.truth_filled_ticks``).
 """
 from __future__ import annotations
 
@@ -73,7 +80,7 @@ from agents import runtime as _runtime  # noqa: F401  (registers the [zenoh] sec
 from .scenario import ScenarioError, load
 
 STOP_WAITS = (1.5, 1.0, 1.0)     # s after SIGINT, SIGTERM, SIGKILL
-READY_TIMEOUT = 60.0             # wall s for every token to appear
+READY_TIMEOUT = 60.0             # wall s for every token to appear (at 1x or faster)
 LIVELINESS_GRACE = 3.0           # wall s a live child's token may be missing before the run
                                  # fails under --on-exit stop (by default a lost token is
                                  # only logged): with the 1 s Zenoh lease an overloaded
@@ -221,7 +228,7 @@ def _interp(a: np.ndarray, fill: float = 0.0, angle: bool = False) -> np.ndarray
 
 
 LEAD_FILL_TICKS = 5      # a record starting this few ticks late: start pose, as a skipped tick
-TRUTH_FILE = "truth-launcher.npz"
+TRUTH_FILE = "truth-launcher.npz"        # (formation.run_records reads it)
 TRUTH_GAP = 0.25         # s: launcher truth samples (10 Hz) further apart are not interpolated
 
 
@@ -267,31 +274,38 @@ def _truth_at(tk: np.ndarray, tt: np.ndarray, S: np.ndarray) -> np.ndarray:
     return out
 
 
-def merge(scn, out: Path, gone=(), info: dict | None = None) -> dict | None:
-    """plant.npz + robot<N>.npz -> trajectory cols (same schema as simulate), by tick.
+def merge(scn, out: Path, gone=(), info: dict | None = None, recs=None) -> dict | None:
+    """The plant's and the robots' records (formation.run_records: the streamed MCAP
+    segments, or the .npz copies) -> trajectory cols (same schema as simulate), by tick.
 
-    The plant's truth is the backbone.  A robot whose record is missing (a SIGKILLed
-    process writes none) or that is in ``gone`` (its process was not running at the end)
-    does not cut the run short: after its record ends (or throughout, without one) its
-    reference and surface columns are NaN and its torques are the ones the plant applied
-    (plant.npz ``tau``).  A restarted robot's record (the second process's; the first
-    one's was lost with it) starts late: NaN before it.  Only the records of robots that
-    ran to the end bound the last tick, as before.  Ticks plant.npz lacks (a killed
-    plant writes none, a restarted one's record starts at its resume) are filled from
+    The plant's truth is the backbone.  A robot whose record is missing or that is in
+    ``gone`` (its process was not running at the end) does not cut the run short: after
+    its record ends (a SIGKILLed robot's stream ends within a flush period of the kill;
+    without a record: throughout) its reference and surface columns are NaN and its
+    torques are the ones the plant applied (``tau``).  A restarted robot's record is its
+    segments in order (the restart's starts where it joined).  Only the records of
+    robots that ran to the end bound the last tick, as before.  Ticks the plant's record
+    lacks (the plant was down, or its stream lost its last flush period) are filled from
     the launcher's 10 Hz truth (TRUTH_FILE, interpolated); ``info["truth_filled_ticks"]``
     counts them."""
+    from . import run_records as rr
     from .report import rows_from_grid
     from .sim import SETTLE
     rate = scn.control["rate_hz"]
     ids = [r.id for r in scn.robots]
-    pf, tf = out / "plant.npz", out / TRUTH_FILE
-    truth = np.load(tf) if tf.exists() else None
-    if truth is not None and [int(i) for i in truth["ids"]] != ids:
-        truth = None
-    if pf.exists():
-        plant = np.load(pf)
-        state = np.array(plant["state"], dtype=float)                 # (K, N, 5)
-        ptau = plant["tau"] if "tau" in plant.files else None      # (K, N, 2): right, left
+    dr = recs if recs is not None else rr.DirRecords(out)
+    truth = rr.truth_record(out, ids)
+    plant = rr.plant_record(out, ids, dr)
+    if plant is not None:
+        state = plant["state"]                                      # (K, N, 5)
+        ptau = plant["tau"]                                         # (K, N, 2): right, left
+        if truth is not None and len(truth["t"]):
+            # the launcher's truth may reach further than a killed plant's stream
+            k_end = int(math.floor(float(truth["t"][-1]) * rate + 1e-9)) + 1
+            if k_end > len(state):
+                state = np.concatenate([state, np.full((k_end - len(state), len(ids), 5), np.nan)])
+                if ptau is not None:
+                    ptau = np.concatenate([ptau, np.full((k_end - len(ptau), len(ids), 2), np.nan)])
     elif truth is not None and len(truth["t"]):
         state = np.full((int(math.floor(float(truth["t"][-1]) * rate + 1e-9)) + 1, len(ids), 5), np.nan)
         ptau = None
@@ -310,8 +324,7 @@ def merge(scn, out: Path, gone=(), info: dict | None = None) -> dict | None:
     recs = {}
     span: dict[int, tuple[int, int]] = {}        # first, last valid tick of each record
     for rid in ids:
-        f = out / f"robot{rid}.npz"
-        r = np.load(f) if f.exists() else None
+        r = rr.robot_record(out, rid, dr, length=K)
         valid = np.nonzero(~np.isnan(r["t"]))[0] if r is not None else []
         if r is None or not len(valid):
             recs[rid] = None
@@ -383,8 +396,10 @@ def merge(scn, out: Path, gone=(), info: dict | None = None) -> dict | None:
     return rows_from_grid(t, ids, fields)
 
 
-def launch_extras(scn, out: Path) -> dict:
+def launch_extras(scn, out: Path, recs=None) -> dict:
     """Loop timing, overruns and leader-pose age of every process (metrics.json 'launch')."""
+    from . import run_records as rr
+    recs = recs if recs is not None else rr.DirRecords(out)
     ext: dict = {"robots": {}}
     ages = []
     for r in scn.robots:
@@ -394,9 +409,9 @@ def launch_extras(scn, out: Path) -> dict:
         tm = json.loads(f.read_text())
         loop = tm.get("loop", {})
         filled = None
-        npz0 = out / f"robot{r.id}.npz"
-        if npz0.exists():
-            t_rec = np.load(npz0)["t"]
+        rec = rr.robot_record(out, r.id, recs)
+        if rec is not None:
+            t_rec = rec["t"]
             valid = np.nonzero(~np.isnan(t_rec))[0]
             if len(valid):
                 filled = int(np.isnan(t_rec[:valid[-1] + 1]).sum())
@@ -406,9 +421,8 @@ def launch_extras(scn, out: Path) -> dict:
             "jitter_ms": loop.get("jitter_ms"), "latency_ms": loop.get("latency_ms"),
             "exec_ms": loop.get("exec_ms"), "leader_pose_age_ms": tm.get("leader_pose_age_ms"),
             "counters": tm.get("counters")}
-        npz = out / f"robot{r.id}.npz"
-        if npz.exists() and r.role == "follower":
-            ages.append(np.load(npz)["leader_ages_ms"])
+        if rec is not None and r.role == "follower":
+            ages.append(np.asarray(rec["leader_ages_ms"], float))
     if ages:
         a = np.concatenate(ages)
         a = a[np.isfinite(a)]
@@ -425,15 +439,17 @@ def launch_extras(scn, out: Path) -> dict:
     return ext
 
 
-def write_loop_figure(scn, out: Path) -> Path | None:
+def write_loop_figure(scn, out: Path, recs=None) -> Path | None:
     import matplotlib
     matplotlib.use("Agg", force=True)
     from matplotlib.figure import Figure
+
+    from . import run_records as rr
+    recs = recs if recs is not None else rr.DirRecords(out)
     series = []
     for r in scn.robots:
-        f = out / f"robot{r.id}.npz"
-        if f.exists():
-            d = np.load(f)
+        d = rr.robot_record(out, r.id, recs)
+        if d is not None:
             if "loop_exec" in d and len(d["loop_exec"]):
                 series.append((r.id, d["loop_latency"], d["loop_exec"], d["loop_wake"]))
     if not series:
@@ -503,12 +519,14 @@ def finish(scn, out: Path, wall: float, figures: bool = True, run: dict | None =
     (the applied [[process_faults]]), ``events`` (liveliness, exits, faults), ``complete``
     and ``incomplete_reason``; metrics.json gets ``faults``, ``launch.events``,
     ``complete`` and ``incomplete_reason``."""
+    from . import run_records as rr
     from .metrics import compute_metrics
     from .report import write_metrics_json, write_trajectory_csv
     run = run or {}
     info: dict = {}
-    cols = merge(scn, out, gone=run.get("gone", ()), info=info)
-    extras = launch_extras(scn, out)
+    recs = rr.DirRecords(out)
+    cols = merge(scn, out, gone=run.get("gone", ()), info=info, recs=recs)
+    extras = launch_extras(scn, out, recs)
     if "truth_filled_ticks" in info:
         extras["truth_filled_ticks"] = info["truth_filled_ticks"]
     extras["events"] = list(run.get("events", []))
@@ -517,9 +535,14 @@ def finish(scn, out: Path, wall: float, figures: bool = True, run: dict | None =
     complete = bool(run.get("complete", True))
     reason = run.get("incomplete_reason")
     faults = fault_report(scn, cols, run.get("faults", []))
+    if recs.by_file:
+        try:
+            rr.write_run_mcap(out, scn, recs, events=extras["events"], faults=faults)
+        except Exception as e:            # run.mcap must not lose the metrics
+            print(f"formation launch: run.mcap failed: {e}", file=sys.stderr)
     if cols is None:
         if complete:
-            complete, reason = False, ("no plant record" if not (out / "plant.npz").exists()
+            complete, reason = False, ("no plant record" if not rr.has_plant(out)
                                        else "records could not be merged")
         write_metrics_json(out / "metrics.json", {
             "scenario": scn.name, "complete": False, "incomplete_reason": reason,
@@ -539,7 +562,7 @@ def finish(scn, out: Path, wall: float, figures: bool = True, run: dict | None =
         except Exception as e:            # figures must not lose the run's data
             print(f"formation launch: figures failed: {e}", file=sys.stderr)
         try:
-            write_loop_figure(scn, out)
+            write_loop_figure(scn, out, recs)
         except Exception as e:
             print(f"formation launch: loop figure failed: {e}", file=sys.stderr)
     return metrics
@@ -623,6 +646,8 @@ ON_EXIT = ("continue", "stop")
 LOST_CONFIRM = 0.1               # wall s a token must stay missing (process alive) to count:
                                  # a dying process's token may go a moment before poll() sees it
 CLOCK_END_GRACE = 0.5            # scenario s past the duration on the clock when no truth comes
+RESPAWN_MAX = 3                  # --respawn: restarts per child at most (a crash loop ends)
+RESPAWN_DELAY = 1.0              # wall s between a child's death and its respawn
 
 
 def _r(t: float | None) -> float | None:
@@ -634,9 +659,13 @@ class Supervisor:
     child exits (planned or not), liveliness lost/back, and the events of it all."""
 
     def __init__(self, scn, children: list[Child], speed: float, quiet: bool,
-                 restart_args=None, on_restart=None, stream=sys.stderr):
+                 restart_args=None, on_restart=None, stream=sys.stderr,
+                 respawn: int = 0, respawn_delay: float = RESPAWN_DELAY):
         from .scenario import process_fault_robot
         self.scn, self.children, self.speed, self.quiet = scn, children, speed, quiet
+        self.respawn, self.respawn_delay = respawn, respawn_delay
+        self.respawns: list[tuple[float, Child]] = []         # (wall time due, child)
+        self.respawned: dict[str, int] = {}                   # name -> times respawned
         self.stream = stream
         self.restart_args = restart_args or (lambda c: [])
         self.on_restart = on_restart or (lambda c: None)
@@ -713,18 +742,42 @@ class Supervisor:
         elif run_over:
             entry["not_restarted"] = "the run ended first"
         else:                                          # restart: the same command again
-            try:
-                c.proc.wait(timeout=5.0)               # SIGKILLed: reaped at once
-            except subprocess.TimeoutExpired:
-                pass
-            old = c.pid
-            c.exit_seen = True
-            c.restart(self.restart_args(c))
+            self._restart(c, t, "restarted")
             entry["ended_at"] = _r(t)
             entry["new_pid"] = c.pid
-            self.event(t, f"restarted (was pid {old})", c)
-            self.say(f"{c.name}: restarted at t={t:.3f} s, pid {c.pid} (was {old})")
-            self.on_restart(c)
+
+    def _restart(self, c: Child, t: float | None, what: str) -> None:
+        """The same command line again (a robot joins from where it stands, the plant
+        resumes from its checkpoint: restart_args) -- the restart fault's and --respawn's
+        one way of starting a child again."""
+        try:
+            c.proc.wait(timeout=5.0)                   # dead already: reaped at once
+        except subprocess.TimeoutExpired:
+            pass
+        old = c.pid
+        c.exit_seen = True
+        c.restart(self.restart_args(c))
+        self.event(t, f"{what} (was pid {old})", c)
+        self.say(f"{c.name}: {what} at t={t if t is not None else math.nan:.3f} s, pid {c.pid} "
+                 f"(was {old})")
+        self.on_restart(c)
+
+    # --- --respawn -------------------------------------------------------------------------
+    def respawn_pending(self, role: str | None = None) -> bool:
+        return any(role is None or c.role == role for _, c in self.respawns)
+
+    def run_respawns(self, t: float | None) -> None:
+        """Start again every child whose respawn delay is over."""
+        now = time.monotonic()
+        for item in [r for r in self.respawns if r[0] <= now]:
+            self.respawns.remove(item)
+            c = item[1]
+            self.respawned[c.name] = self.respawned.get(c.name, 0) + 1
+            self._restart(c, t, f"respawned ({self.respawned[c.name]} of {self.respawn})")
+            for e in reversed(self.exits):
+                if e["process"] == c.name:
+                    e["respawned"] = True
+                    break
 
     def finalize(self, t: float | None) -> None:
         """The run is over: continue what is stopped, note what never came."""
@@ -759,6 +812,13 @@ class Supervisor:
             self.event(t, f"exited unplanned ({exit_desc(code)})", c)
             self.say(f"{c.name} (pid {c.pid}) exited: {exit_desc(code)}"
                      + (f" at t={t:.2f} s" if t is not None else ""))
+            if c.role in ("robot", "plant") and t is not None and not c.stopping:
+                if self.respawned.get(c.name, 0) < self.respawn:
+                    self.respawns.append((time.monotonic() + self.respawn_delay, c))
+                    self.say(f"{c.name}: respawn in {self.respawn_delay:g} s")
+                elif self.respawn:
+                    self.event(t, f"not respawned: {self.respawn} respawns used", c)
+                    self.say(f"{c.name}: not respawned ({self.respawn} respawns used)")
         return new
 
     def check_liveliness(self, watcher, keyof, t: float | None) -> list[Child]:
@@ -804,7 +864,8 @@ class Supervisor:
 def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
            can_interface: str = "auto", figures: bool = True, quiet: bool = False,
            extra_robot_args: list[str] | None = None, realtime: bool = True,
-           on_exit: str = "continue") -> int:
+           on_exit: str = "continue", respawn: int = 0,
+           respawn_delay: float = RESPAWN_DELAY) -> int:
     from agents.runtime import can_channel, team_name
     from protocol import keys
     from protocol.zenoh_config import AliveWatcher, free_tcp_port, open_session, peer_config
@@ -812,15 +873,19 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
 
     if on_exit not in ON_EXIT:
         raise ValueError(f"on_exit must be one of {ON_EXIT}, got {on_exit!r}")
+    if respawn and on_exit == "stop":
+        raise ValueError("respawn and on_exit='stop' exclude each other")
     scn = load(scenario)
     ids = [r.id for r in scn.robots]
     out.mkdir(parents=True, exist_ok=True)
     for stale in ("plant.npz", "trajectory.csv", "metrics.json", "plant-checkpoint.json", TRUTH_FILE,
-                  *(f"robot{r.id}.npz" for r in scn.robots)):
+                  "run.mcap", *(f"robot{r.id}.npz" for r in scn.robots)):
         try:
             (out / stale).unlink()
         except FileNotFoundError:
             pass
+    for stale in [*out.glob("plant*.mcap"), *out.glob("robot*.mcap")]:
+        stale.unlink()              # an earlier run's segments would join this run's
     epoch = time.monotonic()
     team = team_name(scn, None)[:48] + f"-{os.getpid()}"
     py = sys.executable
@@ -896,7 +961,8 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
         # robot joins the running grid by itself
         sup = Supervisor(scn, children, speed, quiet,
                          restart_args=lambda c: ["--resume"] if c.role == "plant" else [],
-                         on_restart=lambda c: write_processes())
+                         on_restart=lambda c: write_processes(),
+                         respawn=respawn, respawn_delay=respawn_delay)
         if not quiet:
             print(f"formation launch: {scn.name}: plant + {len(scn.robots)} robots, speed {speed:g}x "
                   f"-> {out}", file=sys.stderr)
@@ -906,7 +972,8 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
 
         # --- readiness (liveliness tokens) ---
         want = [keys.alive_plant_key(team)] + [keys.alive_robot_key(team, r.id) for r in scn.robots]
-        deadline = time.monotonic() + READY_TIMEOUT
+        ready_limit = READY_TIMEOUT * max(1.0, 1.0 / speed)  # arming runs on the clock (issue 17)
+        deadline = time.monotonic() + ready_limit
         while not watcher.wait_all(want, timeout=0.1):
             dead = [c for c in children if c.poll() is not None]
             if dead or interrupted.is_set() or time.monotonic() > deadline:
@@ -917,9 +984,9 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
                                                              for c in dead))
                 if not dead and not interrupted.is_set():
                     missing = sorted(set(want) - set(watcher.alive))
-                    print(f"formation launch: not ready after {READY_TIMEOUT:.0f} s: {missing}",
+                    print(f"formation launch: not ready after {ready_limit:.0f} s: {missing}",
                           file=sys.stderr)
-                    reasons.append(f"not ready after {READY_TIMEOUT:.0f} s")
+                    reasons.append(f"not ready after {ready_limit:.0f} s")
                     rc = 1
                 break
         ready_wall = time.monotonic() - t_start
@@ -941,6 +1008,7 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
                 sup.run_due(now_t, scn_t)
             now_t = scn_t()
             new_dead = sup.check_exits(now_t, progress)
+            sup.run_respawns(now_t)
             if new_dead and (on_exit == "stop" or now_t is None
                              or any(c.role == "router" for c in new_dead)):
                 failed = new_dead
@@ -949,14 +1017,15 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
                            else "a process died before the start (the plant waits for every robot)")
                     print(f"formation launch: {why}: stopping", file=sys.stderr)
                 break
-            if now_t is None and time.monotonic() - t_start - ready_wall > READY_TIMEOUT:
-                print(f"formation launch: no truth from the plant {READY_TIMEOUT:.0f} s after "
+            if now_t is None and time.monotonic() - t_start - ready_wall > ready_limit:
+                print(f"formation launch: no truth from the plant {ready_limit:.0f} s after "
                       "readiness: stopping", file=sys.stderr)
                 reasons.append("the run never started")
                 rc = 1
                 break
             if not any(c.poll() is None for c in children if c.role == "robot") and \
-                    not any(c.role == "robot" for _, _, c in sup.active):
+                    not any(c.role == "robot" for _, _, c in sup.active) and \
+                    not sup.respawn_pending("robot"):
                 print("formation launch: no robot process left: stopping", file=sys.stderr)
                 break
             long_lost = sup.check_liveliness(watcher, keyof, scn_t())
@@ -1021,7 +1090,8 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
     unplanned = list(sup.dead_unplanned) if sup is not None else []
     bad = list(dict.fromkeys([*failed, *unplanned]))
     for e in (sup.exits if sup is not None else []):
-        reasons.append(f"child died: {e['process']} ({e['signal'] or 'status ' + str(e['status'])})")
+        reasons.append(f"child died: {e['process']} ({e['signal'] or 'status ' + str(e['status'])})"
+                       + (", respawned" if e.get("respawned") else ""))
     for c in children:
         code = c.poll()
         if c not in bad and code not in (0, None) and not c.planned_exit \
@@ -1159,18 +1229,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="an unplanned child exit: continue (default: the others go on, the robots "
                    "make their safe stop; exit 1 at the end) | stop (stop everything at once, as "
                    "does a token missing for LIVELINESS_GRACE s)")
+    p.add_argument("--respawn", nargs="?", type=int, const=RESPAWN_MAX, default=0, metavar="N",
+                   help="start a robot or the plant again after it died unplanned, at most N "
+                   f"times per process (default N {RESPAWN_MAX}); the death still counts "
+                   "(complete: false, exit 1)")
+    p.add_argument("--respawn-delay", type=float, default=RESPAWN_DELAY, metavar="S",
+                   help=f"wall seconds between a death and its respawn (default {RESPAWN_DELAY:g})")
 
 
 def run(args) -> int:
     from .cli import UsageError, check_size, output_dir
     if not (args.speed > 0 and math.isfinite(args.speed)):
         raise UsageError(f"--speed must be a number > 0, got {args.speed}")
+    if args.respawn < 0 or not (0.0 <= args.respawn_delay <= 60.0):
+        raise UsageError(f"--respawn N needs N >= 0 and --respawn-delay S 0..60, got "
+                         f"{args.respawn}, {args.respawn_delay:g}")
+    if args.respawn and args.on_exit == "stop":
+        raise UsageError("--respawn and --on-exit stop exclude each other")
     scn = load(args.scenario)
     check_size(scn, args.speed)
     out = output_dir(args.out, Path("results") / f"{scn.name}-launch")
     return launch(args.scenario, out, speed=args.speed, router=args.router,
                   can_interface=args.can_interface, figures=not args.no_figures, quiet=args.quiet,
-                  realtime=not args.no_realtime, on_exit=args.on_exit)
+                  realtime=not args.no_realtime, on_exit=args.on_exit, respawn=args.respawn,
+                  respawn_delay=args.respawn_delay)
 
 
 def register_cli(sub) -> None:

@@ -1,5 +1,7 @@
 """`formation report DIR [--scenario S] [--no-figures]`: metrics.json, trajectory.csv and the
-figures rebuilt from whatever records a launch directory holds.
+figures rebuilt from whatever records a launch directory holds (formation.run_records:
+the processes' streamed MCAP segments, else their .npz copies, and the launcher's 10 Hz
+truth), and ``run.mcap`` merged again from the segments.
 
 For a run whose launcher was killed (no metrics.json), or to redraw.  The records are
 merged as the launcher merges them (formation.launch.finish: the plant's truth, the
@@ -22,15 +24,17 @@ def run(args) -> int:
     out = Path(args.dir)
     if not out.is_dir():
         raise UsageError(f"{out}: not a directory")
-    if not (out / "plant.npz").exists() and not (out / "truth-launcher.npz").exists():
-        raise UsageError(f"{out}: no plant.npz or truth-launcher.npz: nothing to rebuild from")
+    from .run_records import TRUTH_FILE, has_plant, has_robot
+    if not has_plant(out) and not (out / TRUTH_FILE).exists():
+        raise UsageError(f"{out}: no plant record (plant.mcap, plant.npz) or {TRUTH_FILE}: "
+                         "nothing to rebuild from")
     scn = find_scenario(out, args.scenario)
     old = {}
     try:
         old = json.loads((out / "metrics.json").read_text())
     except (OSError, ValueError):
         pass
-    gone = [r.id for r in scn.robots if not (out / f"robot{r.id}.npz").exists()]
+    gone = [r.id for r in scn.robots if not has_robot(out, r.id)]
     launch_old = old.get("launch", {}) if isinstance(old, dict) else {}
     complete = bool(old.get("complete", False)) and not gone
     reason = old.get("incomplete_reason") or (

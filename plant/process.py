@@ -23,8 +23,11 @@ until a frame arrives.  At every wake it first integrates the physics grid up to
 with the torques in force (Plant.step over k whole steps of h: the torque is constant
 across them, so this is exactly k fixed 1 kHz steps), then applies the new commands,
 runs the axis watchdogs, and emits what is due.  Truth is recorded at every control
-tick (exact grid state) and written at exit to ``plant.npz`` with
-``timing-plant.json``.
+tick (exact grid state) and streamed, once the sensor frames of the wake are out, to
+``plant.mcap`` (protocol.records: ``/robot<N>/pose``, ``/plant/state``, ``/tf``, ``/scene``
+at 10 Hz, ``/status``; flushed every FLUSH_EVERY wall s, so a SIGKILL loses at most that;
+a resumed plant writes the next segment ``plant.<i>.mcap``).  At exit the same truth
+also goes to ``plant.npz`` (a derived copy for older tools) with ``timing-plant.json``.
 """
 from __future__ import annotations
 
@@ -48,6 +51,7 @@ from plant.axis import Axis
 from plant.localisation import Localisation
 from protocol import can_codec as cc
 from protocol import keys
+from protocol import records
 from protocol.bus import send_burst
 from protocol.errors import ProtocolError
 from protocol.messages import Obstacles, Truth
@@ -117,6 +121,14 @@ class PlantProcess:
         self.sensor_clock: list[float] = []         # clock time of its tick
         cp = checkpoint.path_of(self.out)
         self.checkpoint_writer = None if cp is None else checkpoint.Writer(cp)
+        self.to_stream: list[int] = []              # recorded ticks not yet in the stream
+        self.recorder = None
+        if self.out is not None:
+            topics = {f"/robot{rid}/pose": "foxglove.PoseInFrame" for rid in self.ids}
+            topics.update({t: records.GLOBAL_TOPICS[t] for t in
+                           ("/plant/state", "/tf", "/scene", "/status")})
+            self.recorder = records.open_segment(self.out, "plant", topics,
+                                                 metadata={"process": "plant"})
 
     # --- CAN -----------------------------------------------------------------------------
     def send(self, bus, msg) -> None:
@@ -245,12 +257,47 @@ class PlantProcess:
             self.rec_state[k] = self.plant.state
             self.rec_tau[k] = tau
             self.rec_k = max(self.rec_k, k)
+            self.to_stream.append(k)
 
     def start_record(self) -> None:
         """Tick 0: the start poses, torque zero until the robots' first commands."""
         self.record(0, np.zeros((self.n, 2)))
 
     # --- outputs -----------------------------------------------------------------------
+    def stream(self) -> None:
+        """The ticks recorded since the last call into plant.mcap (after the sensor frames
+        went out: recording never delays them); a flush when one is due."""
+        w = self.recorder
+        if w is None:
+            return
+        pending, self.to_stream = self.to_stream, []
+        T, ids = self.T, self.ids
+        for k in pending:
+            ns = records.log_time(k * T)
+            st = self.rec_state[k].tolist()
+            for rid, s in zip(ids, st):
+                w.write(f"/robot{rid}/pose", ns, records.pose_msg(ns, s[0], s[1], s[2]))
+            w.write("/tf", ns, records.tf_msg(ns, [(rid, s[0], s[1], s[2]) for rid, s in zip(ids, st)]))
+            w.write("/plant/state", ns, records.plant_state_msg(k, ids, st, self.rec_tau[k].tolist()))
+        if w.due():
+            w.flush()
+
+    def stream_scene(self, t: float) -> None:
+        if self.recorder is None or t < 0:
+            return
+        from formation.scene import scene_msg
+        ns = records.log_time(t)
+        self.recorder.write("/scene", ns, scene_msg(self.scn, t, dict(zip(self.ids, self.plant.state.tolist()))))
+
+    def stream_status(self, mode: str, reason: str = "") -> None:
+        if self.recorder is None:
+            return
+        t = (self.t_phys - self.t0) if self.t_phys is not None else 0.0
+        self.recorder.write("/status", records.log_time(t), records.json_msg(
+            {"process": "plant", "t": t, "mode": mode, "reason": reason, "overruns": None,
+             "counters": dict(self.counters)}))
+        self.recorder.flush()
+
     def send_sensors(self, tick: int) -> None:
         """Encoder estimates and localisation fixes of the clock-grid tick ``tick``.
 
@@ -287,6 +334,8 @@ class PlantProcess:
     def publish_truth(self, now: float) -> None:
         t = (self.t_phys - self.t0) if self.t_phys is not None else 0.0
         self.truth_seq += 1
+        if self.t_phys is not None:
+            self.stream_scene(t)
         checkpoint.save(self)                 # the world survives a plant restart (--resume)
         try:
             self.pub_truth.put(Truth(self.truth_seq, max(now, 0.0), t, tuple(self.ids),
@@ -308,6 +357,8 @@ class PlantProcess:
         next_world = math.inf if self.t0 is None else now      # resumed: t0 known
         next_truth = math.inf if self.t0 is None else now
         fds = list(self.fd_bus)
+        if self.counters.get("resumed"):
+            self.stream_status("resumed", "from the checkpoint")
         while not self.stop():
             nxt = min(next_tick, next_hb, next_world, next_truth)
             wait = clock.to_wall(nxt - clock.now())
@@ -348,6 +399,7 @@ class PlantProcess:
                 self.t0 = self.tick_base * T
                 next_world = now
                 next_truth = now
+                self.stream_status("started", f"t0 = {self.t0:.3f} on the clock")
             if self.t0 is not None:
                 if now >= next_world:
                     self.publish_world(now)
@@ -355,6 +407,8 @@ class PlantProcess:
                 if now >= next_truth:
                     self.publish_truth(now)
                     next_truth += TRUTH_PERIOD * max(1, math.ceil((now - next_truth) / TRUTH_PERIOD + 1e-9))
+            if self.to_stream:
+                self.stream()
 
     # --- exit ------------------------------------------------------------------------------
     def timing(self) -> dict:
@@ -382,6 +436,12 @@ class PlantProcess:
         try:
             if self.checkpoint_writer is not None:
                 self.checkpoint_writer.close()
+            if self.recorder is not None:
+                try:
+                    self.stream()
+                    self.stream_status("stopped")
+                finally:
+                    self.recorder.close()
             self.write_files()
         finally:
             for ent in (self.token, self.alive):

@@ -123,7 +123,8 @@ def test_planned_kill_of_a_follower_runs_to_the_end_with_its_figures_from_truth(
         assert r["min_obstacle_clearance"] is not None and r["min_robot_distance"] is not None, r
     assert m["robots"]["2"]["formation_error_rms"] is not None
     assert m["robots"]["3"]["formation_error_rms"] is not None
-    assert m["robots"]["3"]["rmse_x"] is None  # no reference without its record (NaN)
+    # its own record streamed up to the kill (protocol.records): its reference until then
+    assert m["robots"]["3"]["rmse_x"] is not None
     assert m["robots"]["3"]["torque_rms"] is not None      # the plant's applied torques
     assert any(e["what"] == "exited (SIGKILL, planned)" for e in _events(m, "robot3"))
     assert not m["launch"].get("exits")
@@ -180,7 +181,8 @@ def test_restart_of_a_follower_and_of_the_plant(procs, tmp_path):
 
 def test_planned_kill_of_the_plant_the_run_goes_on_on_the_clock(procs, tmp_path):
     """No plant: no truth, no plant.npz; the robots hold ('feedback silent') and the run
-    ends at the duration on the shared clock; metrics from the launcher's truth samples."""
+    ends at the duration on the shared clock; metrics from the plant's streamed truth up to
+    the kill (the launcher's truth samples fill the last flush period)."""
     scn = scenario(tmp_path, '[[process_faults]]\ntarget = "plant"\nkind = "kill"\nat = 4.0\n',
                    duration=12.0, name="plant-kill")
     p, out = _launch(procs, tmp_path, scn)
@@ -198,12 +200,14 @@ def test_planned_kill_of_the_plant_the_run_goes_on_on_the_clock(procs, tmp_path)
     assert m["complete"] is True
     assert wall >= 12.0 / SPEED                            # went on to the duration
     assert 3.8 <= m["sim_time"] <= 4.0 + TOL, m["sim_time"]   # truth up to the kill
-    assert m["launch"]["truth_filled_ticks"] == m["ticks"]
+    # the plant's own stream (plant.mcap) holds its truth up to within a flush of the kill:
+    # at most a second of ticks comes from the launcher's 10 Hz samples
+    assert m["launch"].get("truth_filled_ticks", 0) <= 100, m["launch"].get("truth_filled_ticks")
     for rid in ("1", "2", "3"):
         assert m["robots"][rid]["min_obstacle_clearance"] is not None
         assert m["robots"][rid]["rmse_x"] is not None    # their own records up to then
     print(f"\nplanned SIGKILL of the plant at 4 s: rc {rc}, applied at {f['applied_at']:.3f}; run "
-          f"{wall:.1f} s wall from readiness; metrics from {m['launch']['truth_filled_ticks']} ticks "
+          f"{wall:.1f} s wall from readiness; {m['launch'].get('truth_filled_ticks', 0)} ticks "
           f"of launcher truth, sim_time {m['sim_time']:.2f} s, collisions {m['collisions']}")
 
 
