@@ -4,7 +4,9 @@ Starts the plant and one process per robot (and a Zenoh router when asked: ``--r
 or ``[zenoh] router = true`` in the scenario), all on one shared clock (``--epoch`` =
 the launcher's time.monotonic(), ``--speed``).  Zenoh: every process is a peer on
 127.0.0.1 that connects to the launcher's listening endpoint (or to the router);
-multicast scouting is off everywhere (protocol.zenoh_config).
+multicast scouting is off everywhere (protocol.zenoh_config).  ``--secure`` (issue 13,
+formation/secure.py): a per-run CA and certificate per process, an mTLS router on
+``tls/127.0.0.1`` with the run's ACL, every process (launcher too) its client.
 
 Readiness through liveliness only: the launcher waits until the plant's and every
 robot's token are alive (a robot declares its token once its axes are armed), the plant
@@ -865,7 +867,7 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
            can_interface: str = "auto", figures: bool = True, quiet: bool = False,
            extra_robot_args: list[str] | None = None, realtime: bool = True,
            on_exit: str = "continue", respawn: int = 0,
-           respawn_delay: float = RESPAWN_DELAY) -> int:
+           respawn_delay: float = RESPAWN_DELAY, secure: bool = False, live=None) -> int:
     from agents.runtime import can_channel, team_name
     from protocol import keys
     from protocol.zenoh_config import AliveWatcher, free_tcp_port, open_session, peer_config
@@ -875,6 +877,13 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
         raise ValueError(f"on_exit must be one of {ON_EXIT}, got {on_exit!r}")
     if respawn and on_exit == "stop":
         raise ValueError("respawn and on_exit='stop' exclude each other")
+    if secure:                              # issue 13: before any work (one line, exit 2)
+        from . import secure as _secure
+        from .cli import UsageError
+        try:
+            _secure.check_available()
+        except _secure.SecureProfileError as e:
+            raise UsageError(str(e)) from None
     scn = load(scenario)
     ids = [r.id for r in scn.robots]
     out.mkdir(parents=True, exist_ok=True)
@@ -901,6 +910,7 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
     failed: list[Child] = []
     reasons: list[str] = []
     sup: Supervisor | None = None
+    pki = None                                  # --secure: this run's credentials
     gone: set[int] = set()
     t_start = time.monotonic()
     progress = Progress(scn)
@@ -912,6 +922,8 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
     def write_processes():
         (out / "processes.json").write_text(json.dumps(
             {"scenario": scn.name, "team": team, "epoch": epoch, "speed": speed,
+             "zenoh": {"endpoint": endpoint, "secure": bool(secure),
+                       "credentials": str(pki.dir) if pki is not None else None},
              "can": {str(rid): "/".join(can_channel(can_interface, rid, can_prefix)) for rid in ids},
              "launcher_pid": os.getpid(), "processes": [c.info() for c in children]},
             indent=2) + "\n")
@@ -929,10 +941,27 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
             return keys.alive_robot_key(team, c.robot)
         return None
 
+    endpoint = None
     try:
         port = free_tcp_port()
         endpoint = f"tcp/127.0.0.1:{port}"
-        if _wants_router(scn, router):
+        if secure:                  # issue 13: mTLS router with the run's ACL, all clients
+            endpoint = f"tls/127.0.0.1:{port}"
+            pki = _secure.make_run_pki(_secure.identities(ids))
+            router_cfg = _secure.write_router_config(pki, endpoint, team, ids)
+            children.append(Child("router", None, [py, "-m", "protocol.zenoh_config", "router",
+                                                   "--config", str(router_cfg)],
+                                  out / "logs" / "router.log"))
+            write_processes()
+            try:
+                session = _open_when_up(children[0], endpoint, open_session,
+                                        lambda connect: _secure.client_config(
+                                            pki, _secure.LAUNCHER_CN, connect[0]))
+            except Exception as e:
+                raise UsageError(f"--secure: the TLS router on {endpoint} did not start or "
+                                 f"refused the launcher: {_secure.first_line(e)}"
+                                 f"{_secure.log_hint(children[0].log_path)}") from None
+        elif _wants_router(scn, router):
             children.append(Child("router", None, [py, "-m", "protocol.zenoh_config", "router",
                                                    "--listen", endpoint], out / "logs" / "router.log"))
             write_processes()
@@ -941,19 +970,26 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
             session = open_session(peer_config(listen=[endpoint]))
         watcher = AliveWatcher(session, keys.all_alive_key(team))
         status_sub = session.declare_subscriber(keys.all_status_key(team),      # noqa: F841
-                                                lambda s: _on_status(s, progress))
+                                                lambda s: _on_status(s, progress, live))
         truth_sub = session.declare_subscriber(keys.truth_key(team),            # noqa: F841
-                                               lambda s: _on_truth(s, progress))
+                                               lambda s: _on_truth(s, progress, live))
         canlog = CanLog(scn, can_interface, out, can_prefix)
+        if live is not None:                    # --foxglove: torques for the live view
+            for _, _, notifier in canlog.items:
+                notifier.add_listener(live.on_can)
         zc = ["--connect", endpoint]
         rt_plant = ["--rt-priority", str(RT_PLANT)] if realtime else []
         rt_robot = ["--rt-priority", str(RT_ROBOT)] if realtime else []
+
+        def cred(cn: str) -> list[str]:     # --secure: client of the router, own certificate
+            return pki.args(cn) if pki is not None else []
+        from protocol.zenoh_config import PLANT_CN, robot_cn
         children.append(Child("plant", None, [py, "-m", "plant.process", scenario, *common, *zc,
-                                              *rt_plant],
+                                              *cred(PLANT_CN), *rt_plant],
                               out / "logs" / "plant.log"))
         for r in scn.robots:
             children.append(Child("robot", r.id, [py, "-m", "agents.robot", scenario, "--id", str(r.id),
-                                                  *common, *zc, *rt_robot,
+                                                  *common, *zc, *cred(robot_cn(r.id)), *rt_robot,
                                                   *(extra_robot_args or [])],
                                   out / "logs" / f"robot{r.id}.log"))
         write_processes()
@@ -966,8 +1002,14 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
         if not quiet:
             print(f"formation launch: {scn.name}: plant + {len(scn.robots)} robots, speed {speed:g}x "
                   f"-> {out}", file=sys.stderr)
-            print("formation launch: zenoh: no authentication (any process on the endpoint may "
-                  "read and put poses; docs/zenoh-security.md)", file=sys.stderr)
+            if secure:
+                print(f"formation launch: zenoh: secured (--secure): mTLS router on {endpoint}, "
+                      "per-run CA, one certificate per process; ACL: each robot puts only its "
+                      "own keys, the plant only the world's", file=sys.stderr)
+            else:
+                print("formation launch: zenoh: no authentication (any process on the endpoint "
+                      "may read and put poses; docs/zenoh-security.md); use --secure",
+                      file=sys.stderr)
             _capacity_warning(scn, speed)
 
         # --- readiness (liveliness tokens) ---
@@ -1072,6 +1114,10 @@ def launch(scenario: str, out: Path, speed: float = 1.0, router: bool = False,
             except Exception:
                 pass
         stop_children([c for c in children if c.role == "router"])
+        if live is not None:
+            live.stop()                         # --foxglove: the run is over
+        if pki is not None:
+            pki.remove()                        # the run's keys go with the run
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
         if children:
@@ -1183,7 +1229,7 @@ def _open_when_up(router: Child, endpoint: str, open_session, peer_config):
     raise RuntimeError("zenoh router not ready after 20 s")
 
 
-def _on_status(sample, progress: Progress) -> None:
+def _on_status(sample, progress: Progress, live=None) -> None:
     from protocol.errors import ProtocolError
     from protocol.messages import Status
     try:
@@ -1193,9 +1239,11 @@ def _on_status(sample, progress: Progress) -> None:
         return
     with progress.lock:
         progress.modes[st.robot_id] = st.mode
+    if live is not None:
+        live.on_status(st)
 
 
-def _on_truth(sample, progress: Progress) -> None:
+def _on_truth(sample, progress: Progress, live=None) -> None:
     from protocol.errors import ProtocolError
     from protocol.messages import Truth
     try:
@@ -1210,6 +1258,8 @@ def _on_truth(sample, progress: Progress) -> None:
             # samples before the start (the plant publishes from the moment it picks t0)
             # carry t = 0 and say nothing about t0
             progress.t0 = round((tr.stamp - tr.t) / progress.T) * progress.T
+    if live is not None:
+        live.on_truth(tr)
 
 
 # --- CLI ------------------------------------------------------------------------------------------
@@ -1219,6 +1269,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=1.0,
                    help="clock speed: 1 = real time (default), X > 1 faster if the machine keeps up")
     p.add_argument("--router", action="store_true", help="run a Zenoh router process as the hub")
+    p.add_argument("--secure", action="store_true",
+                   help="mTLS + ACL profile (issue 13): per-run CA and one certificate per process "
+                   "(temp dir, 0600, removed at the end), router on tls/127.0.0.1 requiring client "
+                   "certificates; each robot may put only its own keys (implies --router)")
     p.add_argument("--can-interface", default="auto",
                    help="auto (socketcan vcan<N> if present, else loopback UDP) | socketcan | formation_udp")
     p.add_argument("--no-realtime", action="store_true",
@@ -1235,6 +1289,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(complete: false, exit 1)")
     p.add_argument("--respawn-delay", type=float, default=RESPAWN_DELAY, metavar="S",
                    help=f"wall seconds between a death and its respawn (default {RESPAWN_DELAY:g})")
+    from .live import add_argument as _add_live
+    _add_live(p)                                # --foxglove [PORT] (issue 16)
 
 
 def run(args) -> int:
@@ -1249,10 +1305,15 @@ def run(args) -> int:
     scn = load(args.scenario)
     check_size(scn, args.speed)
     out = output_dir(args.out, Path("results") / f"{scn.name}-launch")
+    live = None
+    if getattr(args, "foxglove", None) is not None:   # before any process (bad port: exit 2)
+        from .live import start_launch_view
+        live = start_launch_view(scn, args.foxglove)
     return launch(args.scenario, out, speed=args.speed, router=args.router,
                   can_interface=args.can_interface, figures=not args.no_figures, quiet=args.quiet,
                   realtime=not args.no_realtime, on_exit=args.on_exit, respawn=args.respawn,
-                  respawn_delay=args.respawn_delay)
+                  respawn_delay=args.respawn_delay, secure=getattr(args, "secure", False),
+                  live=live)
 
 
 def register_cli(sub) -> None:
