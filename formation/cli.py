@@ -78,6 +78,12 @@ def cmd_simulate(args) -> int:
     scn = load(args.scenario)
     check_size(scn)
     out = output_dir(args.out, _default_out(scn))
+    view = None
+    if getattr(args, "foxglove", None) is not None:     # issue 16: before the run (bad port: 2)
+        if not (0 < args.speed <= MAX_SPEED):
+            raise UsageError(f"--speed {args.speed:g}: the playback pace is 0..{MAX_SPEED:g}")
+        from .live import start_simulate_view
+        view = start_simulate_view(scn, args.foxglove)
     print(f"formation simulate: {scn.name} ({len(scn.robots)} robots, "
           f"{len(scn.obstacles)} obstacles) -> {out}", file=sys.stderr)
     result = sim.run(scn, progress=not args.quiet)
@@ -89,6 +95,12 @@ def cmd_simulate(args) -> int:
     if not args.no_figures:
         write_figures(scn, result.cols, out, metrics=metrics)
     print(summary_table(metrics))
+    if view is not None:                # --foxglove: play run.mcap at --speed on the wall clock
+        from .live import replay
+        try:
+            replay(out / "run.mcap", args.foxglove, speed=args.speed, server=view)
+        except KeyboardInterrupt:
+            view.stop()
     return safety_exit("simulate", metrics)
 
 
@@ -100,6 +112,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="output directory (default results/<name>)")
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     s.add_argument("--quiet", action="store_true", help="no progress line")
+    from .live import add_argument as _add_live
+    _add_live(s)                        # --foxglove [PORT] (issue 16)
+    s.add_argument("--speed", type=float, default=1.0,
+                   help="with --foxglove: pace of the live view's playback (1 = real time)")
     s.set_defaults(func=cmd_simulate)
     for register in _EXTRA_COMMANDS:
         register(sub)
