@@ -87,7 +87,7 @@ def cmd_simulate(args) -> int:
     print(f"formation simulate: {scn.name} ({len(scn.robots)} robots, "
           f"{len(scn.obstacles)} obstacles) -> {out}", file=sys.stderr)
     result = sim.run(scn, progress=not args.quiet)
-    metrics = compute_metrics(scn, result.cols, result.wall_time)
+    metrics = compute_metrics(scn, result.cols, result.wall_time, slots=result.slots)
     write_trajectory_csv(out / "trajectory.csv", result.cols)
     write_metrics_json(out / "metrics.json", metrics)
     from .run_records import write_sim_mcap

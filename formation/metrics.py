@@ -65,6 +65,63 @@ def formation_errors(scn: Scenario, grid: Grid) -> dict[int, np.ndarray]:
     return {s.id: err[:, k] for k, s in enumerate(followers)}
 
 
+def commanded_errors(scn: Scenario, grid: Grid, slots) -> dict[int, np.ndarray]:
+    """Follower id -> (T,) distance to the slot it was commanded (``slots`` (T, N, 2), the
+    simulator's record: the contracted slot where the formation narrows,
+    formation.core.slot); {} without such a record."""
+    if slots is None:
+        return {}
+    slots = np.asarray(slots, dtype=float)
+    T = len(grid.t)
+    out = {}
+    for s in scn.robots:
+        if s.role == "follower":
+            c = grid.col(s.id)
+            out[s.id] = np.hypot(grid["x"][:, c] - slots[:T, c, 0], grid["y"][:, c] - slots[:T, c, 1])
+    return out
+
+
+def chain_depths(scn: Scenario) -> dict[int, int]:
+    """Robot id -> depth in its chain (a leader 0, its followers 1, theirs 2, ...)."""
+    by_id = {r.id: r for r in scn.robots}
+    out: dict[int, int] = {}
+
+    def depth(rid: int) -> int:
+        if rid not in out:
+            r = by_id[rid]
+            out[rid] = 0 if r.role == "leader" or r.leader not in by_id else 1 + depth(r.leader)
+        return out[rid]
+
+    for r in scn.robots:
+        depth(r.id)
+    return out
+
+
+OUTCOME_SLOT = 0.3      # m: a follower ending this close to its slot reached it
+OUTCOME_REST = 5.0      # s at rest away from the goal at the end: no progress
+
+
+def _outcome(spec, r: dict, grid: Grid, k: int, tol: float, ferr, collisions: int) -> str:
+    """``reached`` | ``no_progress`` (at rest for the last OUTCOME_REST s, not there) |
+    ``timeout`` (still moving at the end, not there) | ``collision``."""
+    if collisions:
+        return "collision"
+    if spec.role == "leader":
+        there = r["final_distance_to_goal"] is not None and r["final_distance_to_goal"] <= tol
+    else:
+        fin = ferr[np.isfinite(ferr)] if ferr is not None else []
+        there = len(fin) > 0 and fin[-1] <= OUTCOME_SLOT
+    if there:
+        return "reached"
+    t = grid.t
+    if len(t) and t[-1] - t[0] >= OUTCOME_REST:
+        late = t >= t[-1] - OUTCOME_REST
+        x, y = grid["x"][late, k], grid["y"][late, k]
+        if np.nanmax(np.hypot(x - x[-1], y - y[-1])) < 0.05:
+            return "no_progress"
+    return "timeout"
+
+
 def obstacle_positions(scn: Scenario, t: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Obstacle centres at times t: cx, cy of shape (T, M) and radii (M,); centre = c0 + v t."""
     t = np.asarray(t, dtype=float).reshape(-1, 1)
@@ -114,7 +171,8 @@ def _rms(a: np.ndarray) -> np.ndarray:
         return out
 
 
-def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float) -> dict[str, Any]:
+def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float,
+                    slots: Any = None) -> dict[str, Any]:
     """Metrics of one run.
 
     Fixed keys: ``scenario``, ``sim_time`` (last t), ``wall_time``, ``collisions`` (contact
@@ -155,6 +213,7 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float) ->
     # --- robot-obstacle clearance and contact events ---
     min_clear = np.full(N, np.inf)
     coll_obs = 0
+    coll_by_robot = np.zeros(N, dtype=np.int64)      # contact events of each robot
     if scn.obstacles and T:
         cx, cy, rad = obstacle_positions(scn, t)
         for k in range(len(rad)):
@@ -165,7 +224,9 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float) ->
             m = np.sqrt(np.fmin.reduce(d2, axis=0)) - (body + rad[k])
             min_clear = np.fmin(min_clear, m)
             if (m < 0).any():
-                coll_obs += int(_events(d2 < (body + rad[k]) ** 2).sum())
+                ev = _events(d2 < (body + rad[k]) ** 2)
+                coll_obs += int(ev.sum())
+                coll_by_robot += ev
 
     # --- robot-robot distance and contact events ---
     # (N, T) contiguous copies: row slices are contiguous, reductions along axis 1
@@ -184,11 +245,16 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float) ->
             min_pair_d2[i + 1:] = np.fmin(min_pair_d2[i + 1:], m)
             touching = np.nonzero(m < lim2)[0]              # events only where contact occurs
             if len(touching):
-                coll_rob += int(_events((d2[touching] < lim2).T).sum())
+                ev = _events((d2[touching] < lim2).T)
+                coll_rob += int(ev.sum())
+                coll_by_robot[i] += int(ev.sum())
+                coll_by_robot[i + 1 + touching] += ev
     min_center = np.sqrt(min_pair_d2)
 
     # --- formation ---
     ferr = formation_errors(scn, grid)
+    cmd_err = commanded_errors(scn, grid, slots)
+    depth = chain_depths(scn)
 
     # --- physical envelope (true state) ---
     from formation.core.envelope import MARGIN, role_limits
@@ -219,6 +285,13 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float) ->
             e = ferr[spec.id]
             r["formation_error_rms"] = _num(_rms(e))
             r["formation_error_max"] = _num(np.fmax.reduce(e)) if T else None
+            r["formation_error_median"] = _num(np.nanmedian(e)) if T else None
+            c = cmd_err.get(spec.id)
+            if c is not None:
+                r["slot_error_rms"] = _num(_rms(c))
+                r["slot_error_median"] = _num(np.nanmedian(c)) if T else None
+                r["slot_error_max"] = _num(np.fmax.reduce(c)) if T else None
+            r["depth"] = depth[spec.id]
         r["min_obstacle_clearance"] = _num(min_clear[k])
         r["max_speed"] = _num(np.fmax.reduce(V[:, k])) if T else None
         r["max_turn_rate"] = _num(np.fmax.reduce(W[:, k])) if T else None
@@ -227,7 +300,13 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float) ->
         r["min_robot_distance"] = _num(min_center[k] - 2 * body)
         r["chattering_index"] = _num(0.5 * (chattering_index(grid["tau_right"][:, k], t)
                                              + chattering_index(grid["tau_left"][:, k], t)))
+        r["outcome"] = _outcome(spec, r, grid, k, tol, ferr.get(spec.id),
+                                coll_by_robot[k])
         robots[str(spec.id)] = r
+    by_depth: dict[int, list[float]] = {}
+    for spec in scn.robots:
+        if spec.role == "follower" and robots[str(spec.id)]["formation_error_rms"] is not None:
+            by_depth.setdefault(depth[spec.id], []).append(robots[str(spec.id)]["formation_error_rms"])
 
     sim_time = _num(t[-1]) if T else 0.0
     wall = float(wall_time)
@@ -247,6 +326,8 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float) ->
         "collisions_robot": coll_rob,
         "min_robot_center_distance": _num(overall_center),
         "envelope_violations": int(env_events.sum()),
+        "formation_error_rms_by_depth": {str(d): max(v) for d, v in sorted(by_depth.items())},
+        "outcomes": {str(spec.id): robots[str(spec.id)]["outcome"] for spec in scn.robots},
     }
 
 

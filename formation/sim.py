@@ -62,6 +62,7 @@ class Result:
     ticks: int
     halted: dict = None           # robot id -> why its agent halted (envelope), if it did
     resumes: dict = None          # robot id -> steps its agent restarted after a gap
+    slots: np.ndarray = None      # (T, N, 2) followers' commanded slots (NaN: leader, skipped)
 
 
 def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
@@ -81,6 +82,7 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
     world = Obstacles.from_scenario(scn)
     n = len(ids)
     cmd_rec = np.zeros((n_ticks, n, len(CMD_FIELDS)))
+    slot_rec = np.full((n_ticks, n, 2), np.nan)   # followers' commanded (contracted) slots
     state_rec = np.zeros((n_ticks, n, len(STATE_FIELDS)))
     # neighbours a follower's safety filter may need to look at (Chebyshev pre-filter)
     near_range = 2 * scn.robot["body_radius"] + scn.follower["safety_margin"] + SENSE_RANGE + 0.5
@@ -148,6 +150,8 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
             ref = cmd.ref
             out[i] = (cmd.tau_right, cmd.tau_left, ref.x, ref.y, ref.theta, cmd.s1, cmd.s2)
             all_done &= cmd.done
+            if agent.role == "follower":
+                slot_rec[k, i] = agent.planner.slot_xy
             if skip is not None:
                 last_out[i], last_done[i] = out[i], cmd.done
         cmd_rec[k] = out
@@ -176,4 +180,5 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
     cols = rows_from_grid(times, ids, fields)
     return Result(cols=cols, wall_time=wall, sim_time=float(times[-1]), ticks=ticks,
                   halted={rid: a.halted for rid, a in agents.items() if a.halted},
-                  resumes={rid: a.resumes for rid, a in agents.items()})
+                  resumes={rid: a.resumes for rid, a in agents.items()},
+                  slots=slot_rec[:ticks])

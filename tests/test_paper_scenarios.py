@@ -37,8 +37,16 @@ def test_paper_targets(name):
     assert followers and all(f["formation_error_rms"] <= 0.15 for f in followers)
 
 
+def field_only(agent):
+    """The paper's planner alone: no guide for local minima (formation.core.guide)."""
+    if agent.role == "leader":
+        agent.planner.guide = None
+
+
 def test_trap_stalls_without_vortex():
-    result, m = run(variant("trap", planner={"vortex": False}))
+    scn = variant("trap", planner={"vortex": False})
+    result = sim.run(scn, configure=field_only)
+    m = compute_metrics(scn, result.cols, result.wall_time)
     assert not m["robots"]["1"]["reached_goal"]
     assert result.sim_time == pytest.approx(load(ROOT / "scenarios/trap.toml").duration)
     grid = grid_from_rows(result.cols)
@@ -75,3 +83,13 @@ def test_simulation_is_deterministic():
     a, _ = run(variant("paper-dynamic-fast", plant={"disturbance": 0.3}))
     b, _ = run(variant("paper-dynamic-fast", plant={"disturbance": 0.3}))
     assert all((a.cols[k] == b.cols[k]).all() for k in a.cols)
+
+
+def test_trap_without_vortex_escapes_on_the_guide():
+    """The progress monitor sees the field stall in the trap and hands over to the guide."""
+    scn = variant("trap", planner={"vortex": False})
+    agents = {}
+    result = sim.run(scn, configure=lambda a: agents.setdefault(a.id, a))
+    m = compute_metrics(scn, result.cols, result.wall_time)
+    assert agents[1].planner.escapes >= 1
+    assert m["robots"]["1"]["reached_goal"] and m["collisions"] == 0

@@ -26,13 +26,14 @@ import math
 from typing import NamedTuple
 
 from .envelope import Envelope, role_limits
+from .guide import NavigationField
 from .kanayama import kanayama, tracking_error
 from .overload import OverloadMonitor
 from .params import RobotParams
 from .planner import LeaderPlanner
 from .safe_stop import SafeStop
 from .sliding_mode import SlidingModeController
-from .slot import FollowerPlanner, slot_point
+from .slot import FollowerPlanner, Trail, column_distances, segment_gap, slot_point
 
 REST_SPEED = 0.02        # m/s and rad/s below which a robot counts as at rest
 SLOT_TOLERANCE = 0.1     # m, a follower this close to its slot (and at rest) is done
@@ -73,6 +74,19 @@ def formation_offsets(scn, robot_id: int) -> list[tuple[float, float]]:
     return out
 
 
+def leader_guide(scn, spec, lateral: float):
+    """The leader's guide over the scenario's static obstacles (formation.core.guide):
+    kept ``narrow`` (a column of robots: body + safety margin + 0.1 m) from every disc,
+    ``wide`` (the whole formation: body + its lateral reach + margin) where there is room;
+    None if no way is open."""
+    body, margin = scn.robot["body_radius"], scn.follower["safety_margin"]
+    discs = [(o.center[0], o.center[1], o.radius) for o in scn.obstacles
+             if o.velocity[0] == 0.0 and o.velocity[1] == 0.0]
+    nav = NavigationField(spec.start[:2], spec.goal, discs, narrow=body + margin + 0.1,
+                          wide=body + lateral + margin)
+    return nav if nav.reachable else None
+
+
 class Agent:
     def __init__(self, spec, params: RobotParams, control: dict, planner_cfg: dict,
                  follower_cfg: dict, leader_clearance: float = 0.0,
@@ -111,6 +125,8 @@ class Agent:
         self.resumes = 0                   # steps that restarted after a gap
         self.follower_slots: dict[int, tuple[float, float]] = {}   # id -> (l, psi), direct
         self.castor = params.castor_offset
+        self.follower_columns: dict[int, float] = {}  # id -> column distance (contraction)
+        self.trail = Trail()               # own positions, for the followers' column places
 
     @classmethod
     def from_scenario(cls, scn, robot_id: int) -> "Agent":
@@ -125,17 +141,34 @@ class Agent:
                     leader_reach=reach, limits=role_limits(scn, spec.role))
         agent.follower_slots = {r.id: (r.separation, r.bearing) for r in scn.robots
                                 if r.role == "follower" and r.leader == spec.id}
+        if spec.role == "leader":
+            agent.planner.set_guide(leader_guide(scn, spec, lateral))
+        if scn.obstacles:
+            cols = column_distances(scn)
+            if spec.role == "follower":
+                agent.planner.column = cols[spec.id]
+                agent.planner.siblings = [(r.separation, r.bearing) for r in scn.robots
+                                          if r.role == "follower" and r.leader == spec.leader]
+            agent.follower_columns = {f: cols[f] for f in agent.follower_slots}
         return agent
 
     def follower_lag(self, own: State, followers) -> float:
         """The largest distance of a direct follower (``followers``: id -> State, only
-        the ones heard from and running) from its slot of our pose (eq. 22)."""
+        the ones heard from and running) from its slot of our pose (eq. 22), or from the
+        way between that slot and its column place (a contracted formation,
+        formation.core.slot), whichever is nearer."""
         lag = 0.0
         for rid, f in followers.items():
             ls = self.follower_slots.get(rid)
             if ls is not None and f is not None:
                 sx, sy = slot_point(own.x, own.y, own.theta, ls[0], ls[1], self.castor)
-                lag = max(lag, math.hypot(f.x - sx, f.y - sy))
+                col = self.follower_columns.get(rid)
+                if col is None:
+                    gap = math.hypot(f.x - sx, f.y - sy)
+                else:
+                    cx, cy, _ = self.trail.point(own.x, own.y, own.theta, col)
+                    gap = segment_gap(sx, sy, cx, cy, f.x, f.y)
+                lag = max(lag, gap)
         return lag
 
     def resume(self, own: State) -> None:
@@ -175,6 +208,8 @@ class Agent:
             dt, late = self.T, dt
         x, y, th, v, w = own
         planner = self.planner
+        if self.follower_columns:
+            self.trail.add(x, y)
         if self.role == "leader":
             lag = self.follower_lag(own, followers) if followers else 0.0
             xr, yr, thr, vr, wr = planner.step(obstacles, dt, neighbours, lag)

@@ -20,13 +20,25 @@ reference like a unicycle; the result is the leader's reference (x, y, theta, v,
   1 - (lag - WAIT_FROM) / WAIT_SPAN (clipped to [0, 1]), so a follower that fell behind (a leader-pose outage, a freeze)
   catches up instead of chasing a leader that drives on.  WAIT_FROM is above what
   dodging a moving obstacle takes (0.92 m in paper-dynamic-fast).
+* progress monitoring: a reference that has not come PROGRESS_GAIN nearer the goal in
+  PROGRESS_WINDOW s of driving (waiting for followers does not count) is in a local
+  minimum of the field (a loop or a dead stop).  It then follows the guide
+  (formation.core.guide: a navigation function over the static obstacles, made with
+  the planner) toward a carrot LOOK_AHEAD down it, the moving obstacles still repelling
+  it and a barrier filter (formation.core.slot) keeping it off the static ones, until
+  the straight way to the goal is open to the whole formation (the field finishes); if the
+  goal cannot be reached, or the guide makes no progress for GIVE_UP_WINDOW s, the
+  leader stops where it is
+  and ``outcome`` says ``no_progress`` (an honest stop, not a wander until the time
+  runs out).  A field that makes progress is never overridden, so the paper's scenes
+  run the paper's planner.
 """
 from __future__ import annotations
 
 import math
 
 from .kanayama import wrap
-from .slot import robots_near, speed_bound
+from .slot import barrier_filter, obstacles_near, robots_near, speed_bound
 from .world import obstacle_rows
 
 HORIZON = 3.0            # s, look-ahead for moving obstacles
@@ -35,6 +47,10 @@ SLOT_SPEED_SHARE = 0.6   # share of the followers' top speed a turning leader ma
 WAIT_FROM = 1.0          # m: a follower this far from its slot starts to slow the leader
 WAIT_SPAN = 1.0          # m more and the leader stops for it
 HEARD_WITHIN = 0.5       # s: only a follower heard from this recently is waited for
+PROGRESS_WINDOW = 15.0   # s of driving without PROGRESS_GAIN toward the goal: a local minimum
+PROGRESS_GAIN = 0.5      # m
+GIVE_UP_WINDOW = 60.0    # s the guide may go without PROGRESS_GAIN along it
+LOOK_AHEAD = 1.5         # m, carrot distance down the guide
 
 
 class LeaderPlanner:
@@ -61,6 +77,49 @@ class LeaderPlanner:
         self.sense = 0            # vortex rotation sense: 0 = free, +1 ccw, -1 cw
         self.stalled_time = 0.0
         self.arrived = False
+        self.guide = None         # NavigationField over the static obstacles (set_guide)
+        self.guide_missing = False  # set_guide(None): the known obstacles close the way
+        self.escapes = 0          # times the monitor handed over to the guide
+        self.mode = "field"       # "field" -> "guide" (local minimum) -> "stopped"
+        self._best = math.inf
+        self._since = 0.0         # s of driving since the last PROGRESS_GAIN
+
+    def set_guide(self, guide) -> None:
+        """The guide (formation.core.guide.NavigationField) for local minima; None if
+        the known obstacles close every way to the goal."""
+        self.guide = guide
+        self.guide_missing = guide is None
+
+    @property
+    def outcome(self) -> str | None:
+        """``no_progress`` once the leader gave up (see the module docstring)."""
+        return "no_progress" if self.mode == "stopped" else None
+
+    def _progress(self, dt: float, waiting: bool) -> None:
+        """Progress monitor: field -> guide -> stopped."""
+        if self.arrived or self.mode == "stopped" or waiting:
+            return
+        if self.mode == "guide" and self.guide.open_to_goal(self.x, self.y):
+            self.mode, self._since = "field", 0.0    # the field finishes (formation-aware,
+        if self.guide is not None:                   # as the paper); cost-to-go: a detour
+            d = self.guide.value(self.x, self.y)     # round a disc is progress
+        else:
+            d = math.hypot(self.gx - self.x, self.gy - self.y)
+        if d < self._best - PROGRESS_GAIN:
+            self._best, self._since = d, 0.0
+            return
+        self._since += dt
+        window = GIVE_UP_WINDOW if self.mode == "guide" else PROGRESS_WINDOW
+        if self._since < window:
+            return
+        if self.mode == "field" and self.guide is not None:
+            self.mode, self._since = "guide", 0.0
+            self.escapes += 1
+            self._best = self.guide.value(self.x, self.y)
+        elif self.mode == "field" and not self.guide_missing:
+            self._since = 0.0        # no guide was set: the field alone, as the paper
+        else:
+            self.mode = "stopped"
 
     def reset_to(self, own) -> None:
         """The reference restarts at the robot's own state (Agent.resume), its speeds
@@ -74,10 +133,18 @@ class LeaderPlanner:
     def field(self, obstacles) -> tuple[float, float]:
         """Desired Cartesian velocity u (m/s) at the reference position (eq. 9 + vortex).
 
-        ``obstacles``: an ``Obstacles.at(t)`` tuple or its ``obstacle_rows``."""
+        ``obstacles``: an ``Obstacles.at(t)`` tuple or its ``obstacle_rows``.  On the
+        guide (mode "guide") the attraction is toward the carrot down the guide and only
+        the moving obstacles repel (step's barrier filter keeps off the static ones)."""
         c = self.cfg
-        ex, ey = self.gx - self.x, self.gy - self.y
+        guided = self.mode == "guide"
+        gx, gy = self.gx, self.gy
+        if guided:
+            gx, gy = self.guide.carrot(self.x, self.y, LOOK_AHEAD)
+        ex, ey = gx - self.x, gy - self.y
         dist = math.hypot(ex, ey)
+        if guided and math.hypot(self.gx - self.x, self.gy - self.y) > 1.0:
+            dist = max(dist, 1.0 + 1e-9)          # conic toward the carrot: full speed
         if dist <= 1.0:
             fx, fy = c["k_att"] * ex, c["k_att"] * ey
         else:
@@ -87,7 +154,10 @@ class LeaderPlanner:
         side = 0.0               # which side of the goal line the active obstacles lie on
         active = False
         vx, vy = self.v * math.cos(self.theta), self.v * math.sin(self.theta)
+        clearance = self.clearance
         for cx, cy, ro, ovx, ovy in obstacle_rows(obstacles):
+            if guided and not (ovx or ovy):
+                continue
             if ovx or ovy:       # moving: position at closest approach within the horizon
                 px, py = cx - self.x, cy - self.y
                 dvx, dvy = ovx - vx, ovy - vy
@@ -96,7 +166,7 @@ class LeaderPlanner:
                 cx, cy = cx + ovx * tca, cy + ovy * tca
             dx, dy = self.x - cx, self.y - cy
             dc = math.hypot(dx, dy)
-            rho = dc - ro - self.clearance
+            rho = dc - ro - clearance
             if rho >= rho0 or dc < 1e-9:
                 continue
             active = True
@@ -137,11 +207,17 @@ class LeaderPlanner:
         that turns back into its own formation does not drive into a robot."""
         c = self.cfg
         dist = math.hypot(self.gx - self.x, self.gy - self.y)
+        waiting = lag > WAIT_FROM
         if self.arrived or dist <= 0.25 * c["goal_tolerance"]:
             self.arrived = True
             v_des = w_des = 0.0
+        elif self.mode == "stopped":
+            v_des = w_des = 0.0
         else:
             ux, uy = self.field(obstacles)
+            if self.mode == "guide":
+                ux, uy, _ = barrier_filter(
+                    ux, uy, obstacles_near(self.x, self.y, obstacles, self.body, self.robot_margin))
             ct, st = math.cos(self.theta), math.sin(self.theta)
             v_des = c["k_p"] * (ux * ct + uy * st)                       # eq. (11)
             speed = math.hypot(ux, uy)
@@ -151,19 +227,28 @@ class LeaderPlanner:
                 wait = max(0.0, 1.0 - (lag - WAIT_FROM) / WAIT_SPAN)   # turn moves the slots too
                 v_des *= wait
                 w_des *= wait
+            near = []
+            if self.mode == "guide":          # the path cuts no corner into a disc
+                near = obstacles_near(self.x, self.y, obstacles, self.body, self.robot_margin)
             if neighbours is not None and len(neighbours):
-                near = robots_near(self.x, self.y, neighbours, self.body, self.robot_margin)
-                if near:
-                    v_des = min(v_des, speed_bound(near, ct, st))
+                near += robots_near(self.x, self.y, neighbours, self.body, self.robot_margin)
+            if near:
+                v_des = min(v_des, speed_bound(near, ct, st))
             w_max = c["max_turn_rate"]
             if self.reach > 0:        # keep every slot's speed within the followers' limit
                 w_max = min(w_max, max(0.05, (SLOT_SPEED_SHARE * self.follower_speed - self.v) / self.reach))
             w_des = min(w_max, max(-w_max, w_des))
+            if dist < 1.0:            # near the goal: no faster than the turn limit can
+                off = abs(math.sin(wrap(math.atan2(self.gy - self.y, self.gx - self.x)
+                                        - self.theta)))     # curve onto it (else it orbits)
+                if off > 1e-3:
+                    v_des = min(v_des, w_max * dist / (2.0 * off))
         dv = c["max_accel"] * dt
         dw = self.angular_accel * dt
         self.v += min(dv, max(-dv, v_des - self.v))
         self.w += min(dw, max(-dw, w_des - self.w))
         self.stalled_time = self.stalled_time + dt if (self.v < 0.01 and not self.arrived) else 0.0
+        self._progress(dt, waiting)
         th_mid = self.theta + 0.5 * self.w * dt
         self.x += self.v * math.cos(th_mid) * dt
         self.y += self.v * math.sin(th_mid) * dt

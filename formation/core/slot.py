@@ -22,10 +22,22 @@ its forward speed is also capped to what keeps every condition along that headin
 robots).  In a 50-robot V formation (formation.generate.v_formation(50)) the follower cap
 took the robot-robot collisions of `formation simulate` from 15 to 2, the leader's (which
 had driven into stopped followers) to 0.
+
+Contraction (gaps narrower than the formation).  A slot that an obstacle makes unsafe
+(the slot within body + margin of a static disc, or the disc between the slot and
+the leader or the follower) is blended toward the follower's place in a column: the
+point ``column`` metres behind its leader along the leader's own trail (the positions it
+was heard at).  The blend weight rises at CONTRACT_RATE and falls at EXPAND_RATE once
+the slot is safe again, so the formation contracts into a column through a gap and
+re-expands after it.  Every robot's column distance comes from one global order
+(``column_distances``: by the slot's distance behind the chain's leader, each follower
+after its own leader), so the column has no two robots at one place.  ``slot_xy`` is
+the commanded (blended) slot, ``nominal_xy`` the eq.-(22) one.
 """
 from __future__ import annotations
 
 import math
+from collections import deque
 
 from .kanayama import wrap
 from .world import obstacle_rows
@@ -35,6 +47,85 @@ ANGULAR_ACCEL = 2.0     # rad/s^2 (the robot itself manages ~4 at full torque)
 K_THETA = 4.0           # heading gain of the follower's steering (eq. 11)
 SENSE_RANGE = 1.5       # m beyond the margin where the filter starts to look
 WAIT_RADIUS = 0.3       # m: a slot this close behind is waited for, not turned to
+CONTRACT_RATE = 1.0     # 1/s: the blend toward the column reaches it in 1 s
+EXPAND_RATE = 0.25      # 1/s: and leaves it in 4 s once the slot is safe
+CONTRACT_AHEAD = 2.0    # s: slots are checked at the leader's pose now and this far ahead
+COLUMN_SPACING = 1.1    # m between robots in the column (2 bodies + margin + 0.4)
+TRAIL_STEP = 0.05       # m between stored trail points
+TRAIL_POINTS = 800      # 40 m of trail
+
+
+def column_distances(scn) -> dict[int, float]:
+    """Follower id -> distance behind its own leader in the column (see the module
+    docstring): followers sorted by how far behind their chain's leader the slot lies,
+    each after its own leader; consecutive places COLUMN_SPACING apart."""
+    by_id = {r.id: r for r in scn.robots}
+    off: dict[int, float] = {}
+
+    def behind(rid: int) -> float:          # slot's distance behind the chain leader
+        if rid not in off:
+            r = by_id[rid]
+            off[rid] = 0.0 if r.role == "leader" or r.leader not in by_id else \
+                behind(r.leader) - r.separation * math.cos(r.bearing)
+        return off[rid]
+
+    for r in scn.robots:
+        behind(r.id)
+    pending = sorted(by_id, key=lambda rid: (off[rid], rid))
+    placed: dict[int, int] = {}
+    rank_of_root: dict[int, int] = {}
+    while pending:
+        for rid in pending:                  # the nearest whose leader is placed
+            r = by_id[rid]
+            if r.role == "leader" or r.leader not in by_id or r.leader in placed:
+                break
+        pending.remove(rid)
+        root = rid
+        while by_id[root].role != "leader" and by_id[root].leader in by_id:
+            root = by_id[root].leader
+        k = rank_of_root.get(root, -1) + 1
+        rank_of_root[root] = k
+        placed[rid] = k
+    return {r.id: COLUMN_SPACING * (placed[r.id] - placed[r.leader])
+            for r in scn.robots if r.role == "follower" and r.leader in by_id}
+
+
+class Trail:
+    """Where a robot has been (newest last, TRAIL_STEP apart, TRAIL_POINTS kept)."""
+
+    def __init__(self):
+        self.pts: deque = deque(maxlen=TRAIL_POINTS)
+
+    def add(self, x: float, y: float) -> None:
+        pts = self.pts
+        if not pts or math.hypot(x - pts[-1][0], y - pts[-1][1]) >= TRAIL_STEP:
+            pts.append((x, y))
+
+    def point(self, x: float, y: float, theta: float, dist: float) -> tuple[float, float, float]:
+        """The point ``dist`` behind (x, y) along the trail, and the trail's heading there
+        (straight back along ``theta`` beyond the stored trail)."""
+        px, py = x, y
+        left = dist
+        heading = theta
+        for qx, qy in reversed(self.pts):
+            seg = math.hypot(px - qx, py - qy)
+            if seg < 1e-9:
+                continue
+            heading = math.atan2(py - qy, px - qx)
+            if seg >= left:
+                f = left / seg
+                return px + f * (qx - px), py + f * (qy - py), heading
+            left -= seg
+            px, py = qx, qy
+        return px - left * math.cos(heading), py - left * math.sin(heading), heading
+
+
+def segment_gap(ax, ay, bx, by, cx, cy) -> float:
+    """Distance from the segment a-b to the point c."""
+    dx, dy = bx - ax, by - ay
+    L2 = dx * dx + dy * dy
+    u = 0.0 if L2 < 1e-12 else min(1.0, max(0.0, ((cx - ax) * dx + (cy - ay) * dy) / L2))
+    return math.hypot(ax + u * dx - cx, ay + u * dy - cy)
 
 
 def slot_point(xl, yl, thl, separation, bearing, d=0.0):
@@ -67,6 +158,42 @@ def speed_bound(near, ct: float, st: float) -> float:
         if toward > 1e-9:
             bound = min(bound, max(0.0, (GAMMA * h + nx * ovx + ny * ovy) / toward))
     return bound
+
+
+def obstacles_near(x: float, y: float, obstacles, body: float, margin: float) -> list:
+    """Barrier conditions (dx, dy, reach, ovx, ovy) of the obstacles near (x, y) (per-axis
+    box): reference minus centre; reach = radius + body + margin."""
+    far = body + margin + SENSE_RANGE
+    near = []
+    for cx, cy, ro, ovx, ovy in obstacle_rows(obstacles):
+        box = ro + far
+        dx = x - cx
+        if abs(dx) < box:
+            dy = y - cy
+            if abs(dy) < box:
+                near.append((dx, dy, ro + body + margin, ovx, ovy))
+    return near
+
+
+def barrier_filter(ux: float, uy: float, near) -> tuple[float, float, bool]:
+    """Apply the barrier conditions in ``near`` in order, each to the u left by the
+    previous one: n . (u - v_o) >= -GAMMA h, a violation fixed by the smallest push along
+    n.  Returns (ux, uy, whether any condition changed u)."""
+    filtered = False
+    hypot = math.hypot
+    for dx, dy, reach, ovx, ovy in near:
+        dc = hypot(dx, dy)
+        h = dc - reach
+        if h > SENSE_RANGE or dc < 1e-9:
+            continue
+        nx, ny = dx / dc, dy / dc
+        rate = nx * (ux - ovx) + ny * (uy - ovy)
+        need = -GAMMA * h
+        if rate < need:                      # the smallest push along n
+            ux += (need - rate) * nx
+            uy += (need - rate) * ny
+            filtered = True
+    return ux, uy, filtered
 
 
 def robots_near(x: float, y: float, neighbours, body: float, margin: float) -> list:
@@ -107,7 +234,61 @@ class FollowerPlanner:
             self.angular_accel = min(ANGULAR_ACCEL, 2.0 * cfg["max_accel"] / reach)
         self.filtered = False        # the safety filter changed u on the last tick
         self._near: list = []        # its barrier conditions (dx, dy, reach, ovx, ovy)
-        self.slot_xy = (self.x, self.y)      # the slot of the last tick (set by step)
+        self.slot_xy = (self.x, self.y)      # the commanded slot of the last tick (step)
+        self.nominal_xy = self.slot_xy       # its eq.-(22) slot
+        self.column = None           # m behind the leader in the column; None: no contraction
+        self.contract = 0.0          # blend weight toward the column place (0..1)
+        self.trail = Trail()         # the leader's positions
+        self.siblings: list = []     # (l, psi) of every direct follower of our leader
+
+    def _unsafe(self, leader, sx, sy, obstacles) -> bool:
+        """A slot of the sibling group (this follower's and its leader's other direct
+        followers', ``siblings``), at the leader's pose now or CONTRACT_AHEAD s ahead,
+        lies within body + margin of a static disc (the barrier keeps a follower out of
+        it), or the disc's body cuts the straight way to it from the leader; or a disc
+        cuts the way from this follower to its own slot (it is behind the disc).  The
+        siblings evaluate the same condition, so the group contracts together and each
+        takes its place in the column from the side it is on."""
+        need, body = self.body + self.margin, self.body
+        lx, ly, th = leader.x, leader.y, leader.theta
+        ahead = max(0.0, leader.v) * CONTRACT_AHEAD
+        ax, ay = lx + ahead * math.cos(th), ly + ahead * math.sin(th)
+        fx, fy = self.x, self.y
+        reach = max(self.l, *(l for l, _ in self.siblings)) if self.siblings else self.l
+        box = need + reach + ahead + max(abs(sx - fx), abs(sy - fy)) + 0.5
+        rows = [(cx, cy, ro) for cx, cy, ro, ovx, ovy in obstacle_rows(obstacles)
+                if not (ovx or ovy)                # a mover is passed, not squeezed through
+                and abs(cx - lx) < box + ro and abs(cy - ly) < box + ro]
+        if not rows:
+            return False
+        for cx, cy, ro in rows:
+            if segment_gap(fx, fy, sx, sy, cx, cy) < ro + body:
+                return True
+        for px, py in ((lx, ly), (ax, ay)) if ahead > 0.05 else ((lx, ly),):
+            for l, psi in self.siblings or ((self.l, self.psi),):
+                qx, qy = slot_point(px, py, th, l, psi, self.d)
+                for cx, cy, ro in rows:
+                    if (math.hypot(qx - cx, qy - cy) < ro + need
+                            or segment_gap(px, py, qx, qy, cx, cy) < ro + body):
+                        return True
+        return False
+
+    def _contracted(self, leader, motion, obstacles, dt: float):
+        """The commanded slot motion: eq. (22)'s blended toward the column place."""
+        self.trail.add(leader.x, leader.y)
+        sx, sy, vx, vy, rate = motion
+        if self._unsafe(leader, sx, sy, obstacles):
+            self.contract = min(1.0, self.contract + CONTRACT_RATE * dt)
+        else:
+            self.contract = max(0.0, self.contract - EXPAND_RATE * dt)
+        a = self.contract
+        if a <= 0.0:
+            return motion
+        cx, cy, ch = self.trail.point(leader.x, leader.y, leader.theta, self.column)
+        sp = max(0.0, leader.v)
+        cvx, cvy = sp * math.cos(ch), sp * math.sin(ch)
+        b = 1.0 - a
+        return (b * sx + a * cx, b * sy + a * cy, b * vx + a * cvx, b * vy + a * cvy, b * rate)
 
     def slot_motion(self, leader) -> tuple[float, float, float, float, float]:
         """Slot position (eq. 22), its velocity, and the rotation rate of that velocity.
@@ -142,34 +323,10 @@ class FollowerPlanner:
         x, y = self.x, self.y
         ux = fvx + self.k_slot * (sx - x)
         uy = fvy + self.k_slot * (sy - y)
-        margin, body = self.margin, self.body
-        far = body + margin + SENSE_RANGE
-        # (dx, dy, reach, ovx, ovy): reference minus centre; reach = radius + body + margin
-        near = []
-        for cx, cy, ro, ovx, ovy in obstacle_rows(obstacles):
-            box = ro + far
-            dx = x - cx
-            if abs(dx) < box:
-                dy = y - cy
-                if abs(dy) < box:
-                    near.append((dx, dy, ro + body + margin, ovx, ovy))
+        near = obstacles_near(x, y, obstacles, self.body, self.margin)
         if neighbours is not None:
-            near += robots_near(x, y, neighbours, body, margin)
-        filtered = False
-        hypot = math.hypot
-        for dx, dy, reach, ovx, ovy in near:     # the barrier conditions
-            dc = hypot(dx, dy)
-            h = dc - reach
-            if h > SENSE_RANGE or dc < 1e-9:
-                continue
-            nx, ny = dx / dc, dy / dc
-            rate = nx * (ux - ovx) + ny * (uy - ovy)
-            need = -GAMMA * h
-            if rate < need:                      # the smallest push along n
-                ux += (need - rate) * nx
-                uy += (need - rate) * ny
-                filtered = True
-        self.filtered = filtered
+            near += robots_near(x, y, neighbours, self.body, self.margin)
+        ux, uy, self.filtered = barrier_filter(ux, uy, near)
         self._near = near
         return ux, uy
 
@@ -189,6 +346,9 @@ class FollowerPlanner:
 
         The slot of this tick is kept in ``self.slot_xy``."""
         motion = self.slot_motion(leader)
+        self.nominal_xy = motion[:2]
+        if self.column is not None:
+            motion = self._contracted(leader, motion, obstacles, dt)
         self.slot_xy = motion[:2]
         ux, uy = self.desired_velocity(motion, obstacles, neighbours)
         speed = math.hypot(ux, uy)

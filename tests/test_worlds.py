@@ -1,0 +1,75 @@
+"""Worlds nobody drew (formation.worlds): a few draws per family in the tests; the whole
+suite is `python -m benchmarks.worlds`."""
+import dataclasses
+import math
+import subprocess
+import sys
+
+import pytest
+
+from benchmarks.worlds import cause
+from formation import sim, worlds
+from formation.metrics import compute_metrics
+from formation.scenario import load, parse
+
+
+@pytest.mark.parametrize("family", worlds.FAMILIES)
+def test_worlds_are_repeatable_and_feasible_by_construction(family):
+    for seed in range(20):
+        a, b = worlds.world(family, seed), worlds.world(family, seed)
+        assert a == b
+        lead = a.leaders[0]
+        body = a.robot["body_radius"]
+        for r in a.robots:                   # every robot starts clear of every disc
+            for o in a.obstacles:
+                if not any(o.velocity):
+                    assert math.dist(r.start[:2], o.center) - o.radius - body > 0.5
+        for o in a.obstacles:                # and the goal is clear
+            if not any(o.velocity):
+                assert math.dist(lead.goal, o.center) - o.radius > 2.0
+
+
+def test_worlds_cli_writes_scenarios_that_load(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "formation.cli", "worlds", "passage",
+                          "--seeds", "3-4", "--out", str(tmp_path)],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    back = load(tmp_path / "passage-4.toml")
+    assert dataclasses.replace(back, path=None) == dataclasses.replace(worlds.world("passage", 4), path=None)
+
+
+def test_worlds_cli_bad_seeds_is_one_line(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "formation.cli", "worlds", "clutter",
+                          "--seeds", "9-2", "--out", str(tmp_path)], capture_output=True, text=True)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
+
+
+# draws the old planner failed (leader looping or stalled in front of a wall): the
+# progress monitor, the guide and the contracting slots pass them
+@pytest.mark.parametrize("family,seed", [("clutter", 3), ("clutter", 6), ("passage", 1),
+                                         ("passage", 5), ("passage", 8), ("movers", 2)])
+def test_world_succeeds(family, seed):
+    scn = worlds.world(family, seed)
+    r = sim.run(scn)
+    m = compute_metrics(scn, r.cols, r.wall_time)
+    assert cause(scn, r.cols, m) is None, (scn.name, m["outcomes"])
+    assert m["collisions"] == 0
+
+
+def test_closed_wall_ends_in_an_honest_stop():
+    """No way to the goal: the leader stops once the field makes no progress, and says so
+    (outcome no_progress), instead of wandering until the time runs out."""
+    robots = [{"id": 1, "role": "leader", "start": [0.0, 0.0, 0.0], "goal": [20.0, 0.0]},
+              {"id": 2, "role": "follower", "leader": 1, "start": [-1.414, -1.414, 0.0],
+               "separation": 2.0, "bearing": -3 * math.pi / 4},
+              {"id": 3, "role": "follower", "leader": 1, "start": [-1.414, 1.414, 0.0],
+               "separation": 2.0, "bearing": 3 * math.pi / 4}]
+    wall = [{"center": [10.0, -30.0 + 0.8 * k], "radius": 0.5} for k in range(76)]
+    scn = parse({"scenario": {"name": "closed", "duration": 150.0}, "robots": robots,
+                 "obstacles": wall}, "<closed>")
+    agents = {}
+    r = sim.run(scn, configure=lambda a: agents.setdefault(a.id, a))
+    m = compute_metrics(scn, r.cols, r.wall_time)
+    assert agents[1].planner.outcome == "no_progress"     # the planner gave up, and says so
+    assert m["outcomes"]["1"] == "no_progress"
+    assert m["collisions"] == 0
