@@ -40,11 +40,11 @@ def calibrate(steps: int = 300) -> float:
     nb = np.zeros((0, 2))
     T = 1.0 / scn.control["rate_hz"]
     best = float("inf")
-    for rep in range(3):
-        t0 = time.perf_counter()
-        for k in range(steps):
+    for rep in range(3):          # CPU time: the cost, not what other work left us of
+        t0 = time.process_time()  # the cores (a wall clock read 31 CPUs for 3 robots at
+        for k in range(steps):    # 2x on a machine busy with other runs)
             ag.step((rep * steps + k) * T, own, leader, obstacles, nb)
-        best = min(best, (time.perf_counter() - t0) / steps)
+        best = min(best, (time.process_time() - t0) / steps)
     return best
 
 

@@ -147,8 +147,8 @@ class Agent:
             cols = column_distances(scn)
             if spec.role == "follower":
                 agent.planner.column = cols[spec.id]
-                agent.planner.siblings = [(r.separation, r.bearing) for r in scn.robots
-                                          if r.role == "follower" and r.leader == spec.leader]
+                agent.planner.set_siblings([(r.separation, r.bearing) for r in scn.robots
+                                            if r.role == "follower" and r.leader == spec.leader])
             agent.follower_columns = {f: cols[f] for f in agent.follower_slots}
         return agent
 

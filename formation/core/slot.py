@@ -239,7 +239,13 @@ class FollowerPlanner:
         self.column = None           # m behind the leader in the column; None: no contraction
         self.contract = 0.0          # blend weight toward the column place (0..1)
         self.trail = Trail()         # the leader's positions
-        self.siblings: list = []     # (l, psi) of every direct follower of our leader
+        self.siblings: list = []     # (l, psi) of every direct follower of our leader (set_siblings)
+        self._sibling_reach = separation
+
+    def set_siblings(self, siblings) -> None:
+        """(l, psi) of every direct follower of our leader, this one included."""
+        self.siblings = list(siblings)
+        self._sibling_reach = max([self.l] + [l for l, _ in self.siblings])
 
     def _unsafe(self, leader, sx, sy, obstacles) -> bool:
         """A slot of the sibling group (this follower's and its leader's other direct
@@ -249,18 +255,19 @@ class FollowerPlanner:
         cuts the way from this follower to its own slot (it is behind the disc).  The
         siblings evaluate the same condition, so the group contracts together and each
         takes its place in the column from the side it is on."""
+        if not obstacles:
+            return False
         need, body = self.body + self.margin, self.body
         lx, ly, th = leader.x, leader.y, leader.theta
         ahead = max(0.0, leader.v) * CONTRACT_AHEAD
-        ax, ay = lx + ahead * math.cos(th), ly + ahead * math.sin(th)
         fx, fy = self.x, self.y
-        reach = max(self.l, *(l for l, _ in self.siblings)) if self.siblings else self.l
-        box = need + reach + ahead + max(abs(sx - fx), abs(sy - fy)) + 0.5
-        rows = [(cx, cy, ro) for cx, cy, ro, ovx, ovy in obstacle_rows(obstacles)
+        box = need + self._sibling_reach + ahead + max(abs(sx - fx), abs(sy - fy)) + 0.5
+        rows = [(cx, cy, ro) for cx, cy, ro, ovx, ovy in obstacles
                 if not (ovx or ovy)                # a mover is passed, not squeezed through
                 and abs(cx - lx) < box + ro and abs(cy - ly) < box + ro]
         if not rows:
             return False
+        ax, ay = lx + ahead * math.cos(th), ly + ahead * math.sin(th)
         for cx, cy, ro in rows:
             if segment_gap(fx, fy, sx, sy, cx, cy) < ro + body:
                 return True
@@ -345,6 +352,7 @@ class FollowerPlanner:
         """Advance the follower's reference by dt; returns (x, y, theta, v, w).
 
         The slot of this tick is kept in ``self.slot_xy``."""
+        obstacles = obstacle_rows(obstacles)          # converted once for this tick
         motion = self.slot_motion(leader)
         self.nominal_xy = motion[:2]
         if self.column is not None:
