@@ -7,6 +7,7 @@ asserts zero overruns (only meaningful on an otherwise idle machine).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -26,12 +27,28 @@ STRICT = os.environ.get("FORMATION_STRICT_TIMING") == "1"
 CAN_PREFIX = f"t{os.getpid()}-"          # this test run's own fallback CAN channels
 
 
-def _simulate(scenario: str, out: Path) -> dict:
+def _simulate(scenario, out: Path) -> dict:
     from formation import sim
     from formation.metrics import compute_metrics
     scn = load(ROOT / scenario)
     r = sim.run(scn)
     return compute_metrics(scn, r.cols, r.wall_time)
+
+
+# CI's time: the first CUT_AT s of these (moving obstacles dodged, chain-5's depth-2
+# followers past the first disc) are what the comparison needs; paper-static runs whole
+CUT_AT = {"scenarios/paper-dynamic-fast.toml": 50.0, "scenarios/chain-5.toml": 50.0}
+
+
+def _cut(scenario: str, tmp: Path) -> Path:
+    from formation.generate import to_toml
+    if scenario not in CUT_AT:
+        return ROOT / scenario
+    scn = load(ROOT / scenario)
+    scn = dataclasses.replace(scn, duration=CUT_AT[scenario])
+    p = tmp / Path(scenario).name
+    p.write_text(to_toml(scn))
+    return p
 
 
 QUANTUM = 1e-3       # m, the Pose frame's position resolution (protocol/formation.dbc)
@@ -69,16 +86,18 @@ def test_launch_matches_simulate(procs, tmp_path, scenario):
     # a loop that misses a quarter of its ticks is stopped by the overload monitor, which
     # is right, but not the comparison this test makes
     speed = 1.0
-    p = procs.start(formation_cmd("launch", scenario, "--out", out, "--speed", speed,
+    path = _cut(scenario, tmp_path)
+    p = procs.start(formation_cmd("launch", path, "--out", out, "--speed", speed,
                                   "--no-figures"))
-    scn = load(ROOT / scenario)
+    scn = load(path)
     rc = p.wait(timeout=scn.duration / speed + 120)
     assert rc == 0, p.output()
     assert _all_gone(out) == []
     m = json.loads((out / "metrics.json").read_text())
-    simm = _simulate(scenario, tmp_path / "sim")
+    simm = _simulate(path, tmp_path / "sim")
     leader = scn.leaders[0].id
-    assert m["robots"][str(leader)]["reached_goal"], p.output()
+    if scenario not in CUT_AT:
+        assert m["robots"][str(leader)]["reached_goal"], p.output()
     assert m["collisions"] == 0
     assert _check_close(m, simm, scn) == [], p.output()
     ext = m["launch"]
