@@ -18,15 +18,32 @@ configurable).  With ``shared=True`` all robots use one channel (``"formation"``
 
 ``open_bus(channel=None, robot_id=r, shared=...)`` derives the channel from the robot id:
 with ``auto`` the SocketCAN name is tried first, then the fallback name.
+
+SocketCAN specifics (exercised for real in a VM: tests/vm/):
+
+* a channel that cannot be opened (no such interface, no CAN in the kernel) is one line,
+  :class:`formation.cli.UsageError` (exit 2), naming the channel and ``docker/vcan-setup.sh``;
+* a link that goes down while open (``ip link set vcan2 down``) is no exception: the kernel
+  reports ENETDOWN once on the socket, :class:`LinkSocketcanBus` turns that into "no frame",
+  says so in one line on logger ``protocol.bus`` (and again when frames are back) and counts
+  it in ``link_down``; sends on the down link fail as sends on a full bus do (the robot and
+  plant loops ride over those), so the robot on it sees its feedback go silent and holds.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import socket
+import time
 
 import can
+
+try:                                   # python-can's SocketCAN module is Linux-only in places
+    from can.interfaces.socketcan import SocketcanBus
+except Exception:                      # pragma: no cover - not Linux
+    SocketcanBus = can.BusABC
 
 log = logging.getLogger("protocol.bus")
 
@@ -65,7 +82,7 @@ def open_bus(interface: str = "auto", channel: str | None = None, *, robot_id: i
             fb_channel = channel_name(robot_id, kind=FALLBACK_INTERFACE, shared=shared)
         if socketcan_available(sc_channel):
             log.info("CAN bus: socketcan on %s", sc_channel)
-            return can.Bus(interface="socketcan", channel=sc_channel, **kw)
+            return open_socketcan(sc_channel, **kw)
         log.info("CAN bus: %s loopback fallback on channel %r (no SocketCAN interface %r)",
                  FALLBACK_INTERFACE, fb_channel, sc_channel)
         return _fallback(fb_channel, **kw)
@@ -75,7 +92,81 @@ def open_bus(interface: str = "auto", channel: str | None = None, *, robot_id: i
         log.info("CAN bus: %s loopback fallback on channel %r", FALLBACK_INTERFACE, channel)
         return _fallback(channel, **kw)
     log.info("CAN bus: %s on %s", interface, channel)
+    if interface == "socketcan":
+        return open_socketcan(channel, **kw)
     return can.Bus(interface=interface, channel=channel, **kw)
+
+
+# --- SocketCAN ---------------------------------------------------------------------------
+LINK_ERRNOS = (errno.ENETDOWN, errno.ENXIO, errno.ENODEV)
+
+
+class LinkSocketcanBus(SocketcanBus):
+    """python-can's SocketCAN bus, except that the link going down is not an exception on
+    receive (python-can raises CanOperationError from ``recv``, which ended a Notifier's
+    thread, or the plant's loop): one log line, ``None`` (no frame), ``link_down`` += 1."""
+
+    link_down = 0
+    _down_at: float | None = None      # time.time() of the report (frames are stamped so)
+
+    def _recv_internal(self, timeout):
+        try:
+            msg, filtered = super()._recv_internal(timeout)
+        except can.CanOperationError as e:
+            if e.error_code not in LINK_ERRNOS:
+                raise
+            self.link_down += 1
+            if self._down_at is None:
+                log.warning("CAN bus %s: link down (%s): no frames until it is back up",
+                            self.channel, os.strerror(e.error_code))
+            self._down_at = time.time()
+            return None, self._is_filtered
+        # frames queued before the link went down may still be read after the report
+        if msg is not None and self._down_at is not None and msg.timestamp > self._down_at:
+            self._down_at = None
+            log.warning("CAN bus %s: frames again", self.channel)
+        return msg, filtered
+
+
+class _Quiet(logging.Filter):
+    def filter(self, record) -> bool:       # python-can's own "Could not access" line
+        return False
+
+
+def _setup_hint(channel: str) -> str:
+    import re
+    m = re.fullmatch(r"vcan(\d+)", channel)
+    make = (f"create it with `sudo docker/vcan-setup.sh up {m.group(1)}`" if m else
+            f"bring {channel} up (`ip link set {channel} up type can bitrate ...`; "
+            "docker/vcan-setup.sh creates virtual vcan<N>)")
+    return make + ", or use --can-interface auto / formation_udp (the loopback fallback)"
+
+
+def open_socketcan(channel: str, **kw) -> LinkSocketcanBus:
+    """A :class:`LinkSocketcanBus` on ``channel``; a channel that cannot be opened is one line
+    (``formation.cli.UsageError``, exit 2) instead of python-can's traceback."""
+    from formation.cli import UsageError
+    if not hasattr(socket, "AF_CAN") or SocketcanBus is can.BusABC:
+        raise UsageError(f"SocketCAN channel {channel}: this Python/OS has no AF_CAN "
+                         "(SocketCAN is Linux only); use --can-interface formation_udp")
+    quiet = _Quiet()
+    pylog = logging.getLogger("can.interfaces.socketcan.socketcan")
+    pylog.addFilter(quiet)
+    try:
+        return LinkSocketcanBus(channel=channel, **kw)
+    except OSError as e:          # python-can lets the socket's OSError through (bind, socket)
+        code = e.errno
+        if code in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT):
+            raise UsageError(f"SocketCAN channel {channel}: this kernel has no SocketCAN "
+                             "(no CAN_RAW sockets: modules can, can-raw); on one that has, "
+                             + _setup_hint(channel)) from None
+        if code in (errno.ENODEV, errno.ENXIO):
+            raise UsageError(f"SocketCAN channel {channel}: no such network interface; "
+                             + _setup_hint(channel)) from None
+        raise UsageError(f"SocketCAN channel {channel}: cannot open it "
+                         f"({e.strerror or e}); " + _setup_hint(channel)) from None
+    finally:
+        pylog.removeFilter(quiet)
 
 
 def _fallback(channel: str, **kw) -> can.BusABC:

@@ -204,10 +204,12 @@ def test_open_bus_auto_prefers_socketcan_when_the_interface_exists(monkeypatch, 
     import protocol.bus as pb
     calls = []
     monkeypatch.setattr(pb, "socketcan_available", lambda ch: ch == "vcan4")
-    monkeypatch.setattr(pb.can, "Bus", lambda **kw: calls.append(kw) or "socketcan-bus")
+    # (SocketCAN opens through open_socketcan: python-can's bus with the link-down handling)
+    monkeypatch.setattr(pb, "open_socketcan",
+                        lambda channel, **kw: calls.append({"channel": channel, **kw}) or "socketcan-bus")
     with caplog.at_level(logging.INFO, logger="protocol.bus"):
         assert pb.open_bus(robot_id=4) == "socketcan-bus"
-    assert calls == [{"interface": "socketcan", "channel": "vcan4"}]
+    assert calls == [{"channel": "vcan4"}]
     lines = [r.getMessage() for r in caplog.records if r.name == "protocol.bus"]
     assert len(lines) == 1 and "socketcan" in lines[0] and "vcan4" in lines[0]
 
