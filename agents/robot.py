@@ -68,7 +68,7 @@ TWO_PI = 2.0 * math.pi
 PHASE = 0.2                 # fraction of the period between the plant's sensor tick and ours
 PHASE_STAGGER = 0.15        # extra phase per level of the leader chain (leaders tick first)
 PHASE_MAX = 0.8
-ARM_TIMEOUT = 10.0          # wall s to see heartbeats and a closed-loop confirmation
+ARM_TIMEOUT = 10.0          # s to see heartbeats and a closed-loop confirmation (arm_limit)
 ARM_RETRY = 0.5             # wall s between re-sent arming requests
 POSE_TIMEOUT_TICKS = 10     # E2E timeout of the localisation fix, in control periods
 # The fix's counter check tolerates as many lost frames as its timeout does (a jump of up
@@ -85,6 +85,13 @@ MODE_CODES = {"arming": 0, "run": 1, "hold": 2, "done": 3, "fault": 4, "stopping
 CAN_MODE = {"arming": cc.MODE_WAITING, "run": cc.MODE_RUNNING, "hold": cc.MODE_WAITING,
             "done": cc.MODE_DONE, "fault": cc.MODE_FAULT, "stopping": cc.MODE_WAITING,
             "overload": cc.MODE_FAULT, "halted": cc.MODE_FAULT}
+
+
+def arm_limit(clock) -> float:
+    """Wall seconds the axes have to arm in: ARM_TIMEOUT, or ARM_TIMEOUT of the clock when
+    that is longer (the plant's heartbeats come on its clock: every 2 s of wall time at
+    0.05x, so a wall-time limit ran out before a slow clock armed)."""
+    return max(ARM_TIMEOUT, clock.to_wall(ARM_TIMEOUT))
 
 
 class ArmError(RuntimeError):
@@ -461,6 +468,7 @@ class Robot:
         """Pre-start loop: arm, declare liveliness, wait for t0.  False if stopped."""
         clock = self.clock
         t_begin = time.monotonic()
+        limit = arm_limit(clock)
         phase = {"state": "wait_hb", "sent": -math.inf, "sent_wall": 0.0}
 
         def tick(k, deadline):
@@ -485,11 +493,11 @@ class Robot:
                 own = self.estimate(deadline)
                 if self.filter.initialised:
                     self.publish_pose(now, own)
-            if phase["state"] != "armed" and time.monotonic() - t_begin > ARM_TIMEOUT:
+            if phase["state"] != "armed" and time.monotonic() - t_begin > limit:
                 missing = [n for n in self.nodes if n not in self.hb]
-                raise ArmError(f"axes not armed within {ARM_TIMEOUT:.0f} s "
+                raise ArmError(f"axes not armed within {limit:.0f} s "
                                f"(no heartbeat from nodes {missing})" if missing else
-                               f"axes not armed within {ARM_TIMEOUT:.0f} s (heartbeats: {self.hb})")
+                               f"axes not armed within {limit:.0f} s (heartbeats: {self.hb})")
 
         def done() -> bool:
             if self.stop():

@@ -183,3 +183,12 @@ def test_a_sample_arriving_while_the_robot_is_built_is_handled():
             r.leader_watch.close()
     finally:
         session.close()
+
+
+@pytest.mark.parametrize("speed,limit", [(1.0, 10.0), (4.0, 10.0), (0.5, 20.0), (0.05, 200.0)])
+def test_arming_limit_follows_a_slow_clock(speed, limit):
+    """The plant's heartbeats run on the clock: at 0.05x they come every 2 s of wall time,
+    and a robot with a 10 s wall-time limit gave up before its axes could arm."""
+    from agents.robot import arm_limit
+    from formation.clock import ScaledClock
+    assert arm_limit(ScaledClock(speed, 0.0)) == pytest.approx(limit)
