@@ -133,11 +133,16 @@ class Rejects:
             return dict(self.counts)
 
 
-def agent_at(scn, robot_id: int, pose: tuple[float, float, float]) -> Agent:
-    """The robot's control core as if its scenario start pose were ``pose``."""
+def agent_at(scn, robot_id: int, pose: tuple[float, float, float], old: Agent | None = None) -> Agent:
+    """The robot's control core as if its scenario start pose were ``pose``; a leader
+    keeps ``old``'s guide (planned once: rebuilding it in the control loop blocked the
+    loop 0.2 s per rebuild, the axes' watchdog tripped, and the robot rebuilt again)."""
     robots = tuple(dataclasses.replace(r, start=tuple(float(x) for x in pose))
                    if r.id == robot_id else r for r in scn.robots)
-    return Agent.from_scenario(dataclasses.replace(scn, robots=robots), robot_id)
+    kw = {}
+    if old is not None and old.role == "leader":
+        kw["guide"] = old.planner.guide
+    return Agent.from_scenario(dataclasses.replace(scn, robots=robots), robot_id, **kw)
 
 
 def wrap_bus(bus, scn, robot_id: int):

@@ -558,7 +558,7 @@ class Robot:
             x, y, th = self.filter.extrapolated(0.0)
             sx, sy, sth = self.spec.start
             if math.hypot(x - sx, y - sy) > 0.05 or abs(math.remainder(th - sth, TWO_PI)) > 0.05:
-                self.agent = faults.agent_at(self.scn, self.rid, (x, y, th))
+                self.agent = faults.agent_at(self.scn, self.rid, (x, y, th), self.agent)
                 self.counters["joined_midrun"] = 1
         last_reason = self.reason
 
@@ -649,7 +649,7 @@ class Robot:
                     if self.held_rest:        # braked to rest (it may have moved unseen, e.g.
                         # coasted while the plant was down): the core starts from here at rest
                         old = self.agent
-                        self.agent = faults.agent_at(self.scn, self.rid, (own.x, own.y, own.theta))
+                        self.agent = faults.agent_at(self.scn, self.rid, (own.x, own.y, own.theta), old)
                         self.agent.resumes = old.resumes
                         if old.halted is not None:    # a halt is for the rest of the run
                             self.agent.halt(old.halted, own)

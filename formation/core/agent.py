@@ -74,6 +74,9 @@ def formation_offsets(scn, robot_id: int) -> list[tuple[float, float]]:
     return out
 
 
+PLAN = object()          # Agent.from_scenario: plan the leader's guide
+
+
 def leader_guide(scn, spec, lateral: float):
     """The leader's guide over the scenario's static obstacles (formation.core.guide):
     kept ``narrow`` (a column of robots: body + safety margin + 0.1 m) from every disc,
@@ -129,7 +132,10 @@ class Agent:
         self.trail = Trail()               # own positions, for the followers' column places
 
     @classmethod
-    def from_scenario(cls, scn, robot_id: int) -> "Agent":
+    def from_scenario(cls, scn, robot_id: int, guide=PLAN) -> "Agent":
+        """``guide``: a leader's guide to reuse (a NavigationField, or None for "no way"),
+        instead of planning it here: planning takes about 0.2 s, which a robot that
+        rebuilds its core inside its control loop (agents.faults.agent_at) cannot spend."""
         spec = scn.robot_by_id(robot_id)
         # a leader keeps room for its formation (the lateral reach of every slot below it)
         # and turns no faster than the farthest of those slots can be followed
@@ -142,7 +148,7 @@ class Agent:
         agent.follower_slots = {r.id: (r.separation, r.bearing) for r in scn.robots
                                 if r.role == "follower" and r.leader == spec.id}
         if spec.role == "leader":
-            agent.planner.set_guide(leader_guide(scn, spec, lateral))
+            agent.planner.set_guide(leader_guide(scn, spec, lateral) if guide is PLAN else guide)
         if scn.obstacles:
             cols = column_distances(scn)
             if spec.role == "follower":

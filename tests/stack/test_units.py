@@ -192,3 +192,18 @@ def test_arming_limit_follows_a_slow_clock(speed, limit):
     from agents.robot import arm_limit
     from formation.clock import ScaledClock
     assert arm_limit(ScaledClock(speed, 0.0)) == pytest.approx(limit)
+
+
+def test_a_rebuilt_leader_core_keeps_its_guide():
+    """Back from a feedback hold the robot rebuilds its core in the control loop; planning
+    the leader's guide there (about 0.2 s) blocked the loop, the axes' watchdog tripped
+    and the robot rebuilt again (51 rebuilds in a leader-SIGSTOP run that never moved)."""
+    from agents.faults import agent_at
+    from formation.core.agent import Agent
+    from formation.scenario import load
+    from pathlib import Path
+    scn = load(Path(__file__).resolve().parents[2] / "scenarios" / "paper-static.toml")
+    old = Agent.from_scenario(scn, 1)
+    new = agent_at(scn, 1, (6.0, 6.0, 0.7), old)
+    assert old.planner.guide is not None and new.planner.guide is old.planner.guide
+    assert (new.planner.x, new.planner.y) == (6.0, 6.0)
