@@ -233,6 +233,9 @@ class Stack:
         return json.loads((self.out / f"timing-{name}.json").read_text())
 
 
+REST_WHEEL_SPEED = 1e-3     # rad/s: below this a wheel counts as at rest in braked()
+
+
 def braked(scn, state: np.ndarray, tau: np.ndarray, i: int) -> np.ndarray:
     """(T,) True at the ticks where robot i's applied torques were its axes' watchdog
     brake (formation.core.dynamics.watchdog_brake): opposing each wheel's motion, no more
@@ -249,6 +252,11 @@ def braked(scn, state: np.ndarray, tau: np.ndarray, i: int) -> np.ndarray:
     tk = tau[1:, i]
     ok = ((np.abs(tk) <= np.maximum(hi, lo) + 1e-9) & (np.abs(tk) >= np.minimum(hi, lo) - 1e-9)
           & (tk * om0 <= 1e-12))
+    # A wheel at rest: the brake law is linear there, so the torque is as small as the speed
+    # and the bracket above is below the plant's sub-step resolution; what matters is that it
+    # stays that small (a robot at rest under torque would fail this).
+    at_rest = (np.abs(om0) < REST_WHEEL_SPEED) & (np.abs(om1) < REST_WHEEL_SPEED)
+    ok |= at_rest & (np.abs(tk) <= abs(watchdog_brake(REST_WHEEL_SPEED, b)) + 1e-9)
     out = np.zeros(len(state), dtype=bool)
     out[1:] = np.all(ok, axis=1)
     return out

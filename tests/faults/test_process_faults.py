@@ -150,7 +150,10 @@ def test_follower_frozen_watchdog_brakes_it_then_it_rearms(stack):
           f"plant watchdog trips "
           f"{tp['counters']['watchdog_trips']}; {sf}")
     assert t_zero - t_last <= wd + 2 * s.T                # within the watchdog timeout (+ tick)
-    assert np.all(brake[frozen])                          # and brake while it is frozen
+    bad = np.flatnonzero(frozen & ~brake)
+    assert bad.size == 0, (f"{bad.size} frozen ticks not braking, first at t={t[bad[0]]:.3f} "
+                           f"(t_last {t_last:.3f}, t_cont {t_cont:.3f}): tau {tau[bad[0], i]}, "
+                           f"state {state[bad[0] - 1:bad[0] + 1, i]}")   # brake while frozen
     assert rest is not None and rest - t_zero <= 0.5      # from ~0.3 m/s (5 m/s^2 at full)
     assert tp["counters"]["watchdog_trips"] >= 2          # both axes
     assert gap > 0.1
