@@ -1,17 +1,19 @@
 """The stack over real SocketCAN (vcan) in a Linux VM (tests/vm/vm.py), against the loopback
-fallback bus in the same VM, and a link taken down mid-run (issue 17).
+fallback bus in the same VM image, and a link taken down mid-run (issue 17).
 
-One VM boot runs tests/vm/guest.py, which does every step and writes its results to the
-output share; this side decodes and asserts.  The VM needs the Debian packages .ci/run
-installs (qemu-system-x86, linux-image-amd64, busybox-static, can-utils); without them
-the test skips with one line saying which is missing.  A VM that is there but fails to
-boot, or a guest step that fails, is a failure, not a skip.
+Two VM boots, side by side, one emulated CPU each: one runs tests/vm/guest.py's socketcan
+and errors steps, the other its udp and bench steps; each writes its results to its own
+output share, and this side decodes and asserts.  The VM needs the Debian packages .ci/run
+installs (qemu-system-x86, linux-image-amd64, busybox-static, can-utils); without them the
+test skips with one line saying which is missing.  A VM that is there but fails to boot, or
+a guest step that fails, is a failure, not a skip.  Opt-in (FORMATION_VM=1): make.py then
+runs it beside the in-process tests, which run at nice 19.
 
-Speed: FORMATION_VM_SPEED (default 0.05x: the clock two emulated TCG CPUs were seen to hold
-for the plant and three robots, 6-11 overruns in ~1800 robot ticks; at 0.1x, on a machine
-shared with other work, robots overloaded; at 0.5x a robot saw 7 of its 50 encoder frames
-a second).  FORMATION_VM_SMP (default 2) emulated CPUs, FORMATION_VM_TIMEOUT (1200 s),
-FORMATION_VM_ECHO=1 shows the guest's console live.
+Speed: FORMATION_VM_SPEED (default 0.05x: the clock two emulated TCG CPUs hold for the
+plant and three robots on a quiet host; at 0.5x a robot saw 7 of its 50 encoder frames a
+second).  FORMATION_VM_SMP (default 2) emulated CPUs per boot, FORMATION_VM_PARALLEL (0:
+one boot after the other; 1: side by side, for FORMATION_VM_SMP=1, which did not hold 0.05x
+here), FORMATION_VM_TIMEOUT (1200 s), FORMATION_VM_ECHO=1 shows the consoles live.
 """
 from __future__ import annotations
 
@@ -34,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = ROOT / "tests" / "vm" / "vm-short.toml"
 SPEED = float(os.environ.get("FORMATION_VM_SPEED", "0.05"))
 TIMEOUT = float(os.environ.get("FORMATION_VM_TIMEOUT", "1200"))
-SMP = int(os.environ.get("FORMATION_VM_SMP", "2"))     # CI's 2 cores: one host thread each
+SMP = int(os.environ.get("FORMATION_VM_SMP", "2"))     # per boot
 MEM = int(os.environ.get("FORMATION_VM_MEM", "2048"))  # MB; tmpfs /tmp and /dev/shm live in it
 QUANTUM = 1e-3                  # m, the Pose frame's position resolution (as tests/stack)
 DB = cantools.database.load_file(str(ROOT / "protocol" / "formation.dbc"))
@@ -96,25 +98,61 @@ def close_to_simulate(m: dict, simm: dict, robots) -> list[str]:
 
 
 OPT_IN = os.environ.get("FORMATION_VM") == "1"
+INSTALL_WAIT = 900.0            # s: .ci/run installs the VM packages while the venv is built
 
 
-@pytest.fixture(scope="module")
-def guest(tmp_path_factory):
-    if not OPT_IN:        # 8 min, and not yet passing on a busy machine (issue 17): CI's
-        pytest.skip("the SocketCAN VM test is opt-in: FORMATION_VM=1 (issue 17)")  # budget
-    try:
-        ver, *_ = vm.find_setup()
-    except vm.Unavailable as e:
-        pytest.skip(f"no VM on this machine: {e}")
-    out = tmp_path_factory.mktemp("vm")
-    steps = os.environ.get("FORMATION_VM_STEPS", "socketcan,udp,errors,bench")   # the order
+def _wait_for_install() -> None:
+    """Until .ci/run's background install of the VM packages is over (its flag file gone)."""
+    flag = os.environ.get("FORMATION_VM_PENDING")
+    if not flag:
+        return
+    import time
+    deadline = time.monotonic() + INSTALL_WAIT
+    while os.path.exists(flag) and time.monotonic() < deadline:
+        time.sleep(1.0)
+
+
+# One VM boot per run, so that neither run inherits what the other left in the guest.
+BOOTS = {"socketcan": "socketcan,errors", "udp": "udp,bench"}
+PARALLEL = os.environ.get("FORMATION_VM_PARALLEL", "0") == "1"
+
+
+def _boot(name: str, steps: str, out: Path, ver: str) -> dict:
     cmd = f"{sys.executable} tests/vm/guest.py $VM_OUT --speed {SPEED!r} --steps {steps}"
     echo = sys.stderr if os.environ.get("FORMATION_VM_ECHO") == "1" else None  # the console, live
     rc, console = vm.run(cmd, out=out, timeout=TIMEOUT, smp=SMP, mem=MEM, echo=echo, cwd=ROOT)
     (out / "console.log").write_text(console)
-    assert rc == 0, f"VM (kernel {ver}) exit {rc}:\n" + "\n".join(console.splitlines()[-60:])
+    assert rc == 0, (f"VM {name} (kernel {ver}) exit {rc}:\n"
+                     + "\n".join(console.splitlines()[-60:]))
     g = json.loads((out / "guest.json").read_text())
-    g["_out"] = out
+    g["_out"] = {k: out for k in steps.split(",")}
+    return g
+
+
+@pytest.fixture(scope="module")
+def guest(tmp_path_factory):
+    if not OPT_IN:        # 10 min, and not yet holding its clock on a busy machine (issue 17)
+        pytest.skip("the SocketCAN VM test is opt-in: FORMATION_VM=1 (issue 17)")
+    _wait_for_install()
+    try:
+        ver, *_ = vm.find_setup()
+    except vm.Unavailable as e:
+        pytest.skip(f"no VM on this machine: {e}")
+    root = tmp_path_factory.mktemp("vm")
+    outs = {name: root / name for name in BOOTS}
+    if PARALLEL:
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(len(BOOTS)) as ex:
+            futs = {n: ex.submit(_boot, n, st, outs[n], ver) for n, st in BOOTS.items()}
+            boots = {n: f.result() for n, f in futs.items()}
+    else:
+        boots = {n: _boot(n, st, outs[n], ver) for n, st in BOOTS.items()}
+    g = dict(boots["socketcan"])
+    for k in ("udp", "bench", "before_udp"):
+        if k in boots["udp"]:
+            g[k] = boots["udp"][k]
+    g["step_wall"] = {**boots["socketcan"]["step_wall"], **boots["udp"]["step_wall"]}
+    g["_out"] = {**boots["socketcan"]["_out"], **boots["udp"]["_out"]}
     return g
 
 
@@ -128,7 +166,7 @@ def _why(res: dict) -> str:
 
 
 def _metrics(g, name) -> dict:
-    return json.loads((g["_out"] / name / "run" / "metrics.json").read_text())
+    return json.loads((g["_out"][name] / name / "run" / "metrics.json").read_text())
 
 
 def test_missing_vcan_channel_is_one_line_in_the_vm(guest):
@@ -169,9 +207,9 @@ def test_stack_over_socketcan_matches_simulate_and_fallback(guest):
         assert bad == [], f"{name}: {bad}"
         summary[name] = m
     # the frames: real candump on vcan, the launcher's logger on the fallback
-    sc = decode_log(guest["_out"] / guest["socketcan"]["candump"])
+    sc = decode_log(guest["_out"]["socketcan"] / guest["socketcan"]["candump"])
     udp = [f for r in scn.robots
-           for f in decode_log(guest["_out"] / "udp" / "run" / f"can-robot{r.id}.log")]
+           for f in decode_log(guest["_out"]["udp"] / "udp" / "run" / f"can-robot{r.id}.log")]
     assert {f[1] for f in sc} == {f"vcan{r.id}" for r in scn.robots}
     kinds_sc = {(who, name) for _, _, who, name, _ in sc}
     kinds_udp = {(who, name) for _, _, who, name, _ in udp}
@@ -239,7 +277,7 @@ def test_link_down_holds_that_robot_only(guest):
     assert cnt[down].get("hold_ticks", 0) > 0, cnt[down]
     assert all(cnt[r.id].get("hold_ticks", 0) == 0 for r in _compared(scn, guest)), cnt
     # candump (-D) went on on the other links; vcan3 fell silent at the fault
-    frames = decode_log(guest["_out"] / f["candump"])
+    frames = decode_log(guest["_out"]["socketcan"] / f["candump"])
     last = {c: max(t for t, ch, *_ in frames if ch == c) for c in {fr[1] for fr in frames}}
     for r in _compared(scn, guest):
         assert last[f"vcan{r.id}"] - last[f"vcan{down}"] > 1.0 / SPEED, last   # > 1 s of clock
