@@ -3,6 +3,7 @@
 
     python3 make.py run     # create .venv, install, run the paper scenario as separate processes
     python3 make.py test    # create .venv, install with test extras, run the whole test suite
+                            # (with arguments: pytest with those arguments, nothing else)
 
 Extra arguments after the verb are passed on (to `formation launch` or to pytest).
 """
@@ -45,7 +46,37 @@ def main(argv: list[str]) -> int:
         args = rest or ["scenarios/paper-static.toml", "--out", "results/paper-static"]
         return subprocess.call([str(BIN / "formation"), "launch", *args], cwd=ROOT)
     _ensure_venv("test")
-    return subprocess.call([str(PY), "-m", "pytest", *rest], cwd=ROOT)
+    if rest:
+        return subprocess.call([str(PY), "-m", "pytest", *rest], cwd=ROOT)
+    return _whole_suite()
+
+
+def _whole_suite() -> int:
+    """Every test, in two phases, to fit CI's 25 minutes on 2 cores:
+
+    1. the in-process tests on two xdist workers; with FORMATION_VM=1 the SocketCAN VM test
+       (tests/vm) beside them, and they at nice 19: the guest's clock is then the only
+       timing-sensitive thing running, and nice gives it the CPU first;
+    2. the multi-process tests, one at a time: each holds its robots' rate on its own clock,
+       and two at once would overload two cores.
+    """
+    pytest = [str(PY), "-m", "pytest"]
+    fast = [*pytest, "-m", "not slow", "-n", "2", "--ignore=tests/vm"]
+    rcs = {}
+    if os.environ.get("FORMATION_VM") == "1":
+        vm_log = ROOT / ".pytest-vm.log"
+        with open(vm_log, "w") as log:
+            vm = subprocess.Popen([*pytest, "tests/vm", "-p", "no:cacheprovider"], cwd=ROOT,
+                                  stdout=log, stderr=subprocess.STDOUT)
+            rcs["in-process"] = subprocess.call(["nice", "-n", "19", *fast], cwd=ROOT)
+            rcs["vm"] = vm.wait()
+        print(f"\n----- tests/vm (run beside the in-process tests; log {vm_log.name}) -----")
+        print(vm_log.read_text(), end="", flush=True)
+    else:
+        rcs["in-process"] = subprocess.call(fast, cwd=ROOT)
+    rcs["multi-process"] = subprocess.call([*pytest, "-m", "slow", "--ignore=tests/vm"], cwd=ROOT)
+    print("make.py test: " + ", ".join(f"{k} exit {v}" for k, v in rcs.items()), flush=True)
+    return max(rcs.values())
 
 
 if __name__ == "__main__":

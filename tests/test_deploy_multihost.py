@@ -23,7 +23,8 @@ Scheduling as the launcher's: plant and robots SCHED_FIFO (formation.launch.RT_P
 RT_ROBOT); the router too (``chrt``, the robots' priority: every sample crosses it, and
 a router host runs nothing else); the observer normal.
 
-Outcome checked (the same as on loopback): leader reaches its goal, zero collisions,
+Outcome checked over paper-static's first CUT_AT s (the same as on loopback): the leader
+on its way (not stopped), zero collisions,
 each follower's formation error within the loopback run's bounds (rms within 1.5x, worst
 instant within 2x + 5 cm).  The loopback run is ``formation launch --router`` at the same
 ``--speed`` (FORMATION_MULTIHOST_SPEED, default 2).  FORMATION_MULTIHOST_ZENOH=tcp runs
@@ -48,7 +49,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENARIO = ROOT / "scenarios" / "paper-static.toml"
+PAPER = ROOT / "scenarios" / "paper-static.toml"
+CUT_AT = 40.0              # s of scenario: about 20 m of the leader's way (CI's time)
+SCENARIO = PAPER           # the test runs its cut copy (_cut)
 OBSERVER = ROOT / "tests" / "deploy_observer.py"
 SPEED = float(os.environ.get("FORMATION_MULTIHOST_SPEED", "2"))
 SUBNET = "10.77.6"
@@ -257,8 +260,7 @@ def _metrics(out: Path, wall: float) -> dict:
 
 def _summary(m: dict) -> dict:
     rob = m["robots"]
-    return {"leader_reached_goal": rob["1"]["reached_goal"],
-            "time_to_goal": rob["1"]["time_to_goal"],
+    return {"leader_outcome": rob["1"]["outcome"],
             "collisions": m["collisions"],
             "form_rms": {k: v["formation_error_rms"] for k, v in rob.items() if v["role"] == "follower"},
             "form_max": {k: v["formation_error_max"] for k, v in rob.items() if v["role"] == "follower"},
@@ -387,7 +389,18 @@ def lan():
         assert not left, f"namespaces left behind: {left}"
 
 
-def test_paper_static_across_namespaces_matches_loopback(lan, tmp_path):
+def _cut(d: Path) -> Path:
+    import dataclasses
+
+    from formation.generate import to_toml
+    from formation.scenario import load
+    p = d / PAPER.name
+    p.write_text(to_toml(dataclasses.replace(load(PAPER), duration=CUT_AT)))
+    return p
+
+
+def test_paper_static_across_namespaces_matches_loopback(lan, tmp_path, monkeypatch):
+    monkeypatch.setattr(sys.modules[__name__], "SCENARIO", _cut(tmp_path))
     loop = _summary(run_loopback(tmp_path / "loopback"))
     want = os.environ.get("FORMATION_MULTIHOST_ZENOH", "mtls")      # mtls | tcp
     secure = want == "mtls" and shutil.which("openssl") is not None
@@ -398,10 +411,11 @@ def test_paper_static_across_namespaces_matches_loopback(lan, tmp_path):
     (tmp_path / "comparison.json").write_text(json.dumps(report, indent=2, default=float))
     print(json.dumps(report, indent=2, default=float))
     # the loopback run is the reference: it must itself show the paper outcome
-    assert loop["leader_reached_goal"], f"loopback run: leader did not reach the goal: {loop}"
+    # (cut at CUT_AT s: the leader is still on its way, metrics' "timeout", not stopped)
+    assert loop["leader_outcome"] == "timeout", f"loopback run: leader stopped: {loop}"
     assert loop["collisions"] == 0, loop
     # the same outcome across the namespaces
-    assert multi["leader_reached_goal"], f"multi-host: leader did not reach the goal: {report}"
+    assert multi["leader_outcome"] == "timeout", f"multi-host: leader stopped: {report}"
     assert multi["collisions"] == 0, report
     for rid in loop["form_rms"]:
         for key, bound in (("form_rms", RMS_FACTOR * loop["form_rms"][rid]),

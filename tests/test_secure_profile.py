@@ -5,7 +5,7 @@ Fast: the credentials (0700 dir, 0600 files, CN = identity, SAN 127.0.0.1, no CA
 disk, removed), the router's config (tls only, mTLS, ACL scopes), and the two one-line
 errors (exit 2): no ``cryptography``; a router that cannot start with TLS.
 
-Slow (one plain and one secure launch of paper-static, sequentially, at
+Slow (one plain and one secure launch of paper-static's first CUT_AT s, sequentially, at
 FORMATION_SECURE_SPEED, default 2x): while each run is going, a separate *forger process*
 (only zenoh + the project's message codec) forges the leader's pose -- y + 3 m,
 seq = genuine + 1e6, stamp extrapolated, 100 Hz for FORGE_S wall s:
@@ -17,7 +17,7 @@ seq = genuine + 1e6, stamp extrapolated, 100 Hz for FORGE_S wall s:
   certificate (taken from the run's command lines: a compromised robot) it connects, sees
   the genuine leader poses and the followers' subscriptions (matching), but its puts on
   robot 1's pose are denied by the router: the followers never receive one (no
-  ``implausible``, no neighbour-table rejects), and the run reaches the goal as usual.
+  ``implausible``, no neighbour-table rejects), and the run goes on as usual.
 
 Sync on events only: the launcher's "all N processes ready" line, the forger's first
 genuine pose and its publisher's matching status.  The overhead of --secure (leader-pose
@@ -45,6 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "scenarios" / "paper-static.toml"
 SPEED = float(os.environ.get("FORMATION_SECURE_SPEED", "2"))
 FORGE_S = 6.0
+CUT_AT = 60.0           # s of scenario: at 2x, 30 s of wall for two forgers of 6 s each
 LEADER, FOLLOWERS, IMPOSTOR = 1, (2, 3), 2
 READY_WAIT = 120.0
 
@@ -210,9 +211,9 @@ def _arg(cmd: list[str], opt: str) -> str:
 class Launch:
     """``formation launch`` as a child; its stderr lines read by a thread."""
 
-    def __init__(self, out: Path, secure_: bool):
+    def __init__(self, scenario: Path, out: Path, secure_: bool):
         self.out = out
-        cmd = [sys.executable, "-m", "formation.cli", "launch", str(SCENARIO), "--out", str(out),
+        cmd = [sys.executable, "-m", "formation.cli", "launch", str(scenario), "--out", str(out),
                "--speed", repr(SPEED), "--no-figures"] + (["--secure"] if secure_ else [])
         self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True)
@@ -261,7 +262,7 @@ def _summary(out: Path) -> dict:
     rob = m["robots"]
     cpu = {rid: json.loads((out / f"timing-robot{rid}.json").read_text())["cpu_s"]
            for rid in (LEADER, *FOLLOWERS)}
-    return {"leader_reached_goal": rob[str(LEADER)]["reached_goal"],
+    return {"leader_outcome": rob[str(LEADER)]["outcome"],
             "collisions": m["collisions"],
             "form_rms": {r: rob[str(r)]["formation_error_rms"] for r in FOLLOWERS},
             "form_max": {r: rob[str(r)]["formation_error_max"] for r in FOLLOWERS},
@@ -273,14 +274,28 @@ def _summary(out: Path) -> dict:
             "forged_seen": _forged_seen(out)}
 
 
+def _cut(path: Path, d: Path) -> Path:
+    """The scenario's first CUT_AT s: the forgers' whole window and the followers' slots
+    along the leader's first leg (the rest of the way to the goal adds nothing here)."""
+    import dataclasses
+
+    from formation.generate import to_toml
+    from formation.scenario import load
+    scn = load(path)
+    p = d / path.name
+    p.write_text(to_toml(dataclasses.replace(scn, duration=CUT_AT)))
+    return p
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """The plain run (control) and the secure run, one after the other, each with forgers."""
     base = tmp_path_factory.mktemp("secure")
+    scenario = _cut(SCENARIO, base)
     res: dict = {}
     for name in ("plain", "secure"):
         out = base / name
-        la = Launch(out, secure_=name == "secure")
+        la = Launch(scenario, out, secure_=name == "secure")
         try:
             la.wait_ready()
             info = json.loads((out / "processes.json").read_text())
@@ -343,7 +358,8 @@ def test_secure_launch_keeps_forgers_away_from_the_followers(runs):
     assert int(out["GENUINE"]) > 0 and out["MATCHED"] == "True" and int(out["SENT"]) > 100, out
     s = r["summary"]
     assert s["forged_seen"] == {rid: 0 for rid in FOLLOWERS}, s["forged_seen"]
-    assert s["leader_reached_goal"] and s["collisions"] == 0, s
+    # the cut run ends with the leader still on its way (metrics' "timeout"), not stopped
+    assert s["leader_outcome"] == "timeout" and s["collisions"] == 0, s
     assert all(v <= 0.05 for v in s["form_rms"].values()), s["form_rms"]
     if "summary" in runs["plain"]:          # slot error within 0.03 m of the plain run's
         p = runs["plain"]["summary"]

@@ -4,6 +4,7 @@ simulator): a short gap is held through, a long one ends in a controlled stop on
 newest sample is older than the staleness limit, and the follower rejoins when fresh
 samples return.  And the issue's link case through `formation launch`."""
 import json
+import re
 
 import numpy as np
 import pytest
@@ -75,7 +76,8 @@ duration = {long_}
 def test_paper_static_with_latency_jitter_loss_in_launch(procs, tmp_path):
     """The issue's case: latency 0.1 s, jitter 0.02 s, drop 0.2 on every leader-pose link."""
     scn = tmp_path / "static-link.toml"
-    scn.write_text((ROOT / "scenarios/paper-static.toml").read_text()
+    src = (ROOT / "scenarios/paper-static.toml").read_text()     # its first 50 s: CI's time
+    scn.write_text(re.sub(r"(?m)^duration = .*$", "duration = 50.0", src, count=1)
                    + "\n[link]\nlatency = 0.1\njitter = 0.02\ndrop = 0.2\n")
     out = tmp_path / "run"
     procs.watch(out)
@@ -88,10 +90,10 @@ def test_paper_static_with_latency_jitter_loss_in_launch(procs, tmp_path):
     tm = {rid: json.loads((out / f"timing-robot{rid}.json").read_text())["counters"] for rid in (2, 3)}
     drop = {rid: tm[rid]["link_dropped"] / tm[rid]["link_sent"] for rid in (2, 3)}
     print(f"\nlaunch paper-static, link 0.1 s / 0.02 s / 20 %: collisions {m['collisions']}, "
-          f"formation error rms {rms}, link loss {drop}, leader at goal "
-          f"{m['robots']['1']['reached_goal']}, overruns {m['launch']['overruns_total']}")
+          f"formation error rms {rms}, link loss {drop}, leader "
+          f"{m['robots']['1']['outcome']}, overruns {m['launch']['overruns_total']}")
     assert m["collisions"] == 0
     assert max(rms.values()) <= 0.2
-    assert m["robots"]["1"]["reached_goal"]
+    assert m["robots"]["1"]["outcome"] == "timeout"          # still on its way at 50 s
     for rid in (2, 3):
         assert 0.15 < drop[rid] < 0.25                      # the link really dropped 20 %
