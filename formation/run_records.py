@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 import math
+import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -220,15 +222,83 @@ def _event_msgs(events=(), faults=()):
     return out
 
 
-def write_run_mcap(out: Path, scn, recs: DirRecords | None = None, events=(), faults=()) -> Path:
+_CAN_LINE = re.compile(r"\((\d+\.\d+)\)\s+(\S+)\s+([0-9A-Fa-f]+)#([0-9A-Fa-f]*)")
+
+
+def _can_clock(out: Path) -> tuple[float, float, float] | None:
+    """(wall time of the shared clock's zero, speed, the plant's start t0 on that clock) of a
+    launch directory: scenario t = (wall - wall0) * speed - t0.  From processes.json (its
+    ``wall_epoch``; a directory without it: its monotonic epoch moved to the wall clock by
+    the two clocks' offset now, exact on the same boot if the clock was not stepped) and
+    the plant's checkpoint (or timing) file."""
+    try:
+        info = json.loads((out / "processes.json").read_text())
+        wall0 = info.get("wall_epoch")
+        if wall0 is None:
+            wall0 = float(info["epoch"]) + (time.time() - time.monotonic())
+        speed = float(info["speed"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    for name in ("plant-checkpoint.json", "timing-plant.json"):
+        try:
+            t0 = json.loads((out / name).read_text()).get("t0")
+        except (OSError, ValueError):
+            continue
+        if t0 is not None:
+            return float(wall0), speed, float(t0)
+    return None                          # the plant never started: no scenario clock
+
+
+def can_msgs(out: Path, scn) -> list[tuple[int, str, bytes]]:
+    """``/can/robot<N>``: every frame of the launcher's candump logs (``can-robot<N>.log``) on
+    the scenario clock, with its DBC message name, node and signals when it is one of the
+    DBC's frames (the CRC of an E2E frame is not checked here: a bad one is shown as sent)."""
+    import can
+
+    from protocol import can_codec as cc
+    clock = _can_clock(out)
+    if clock is None:
+        return []
+    wall0, speed, t0 = clock
+    msgs = []
+    for r in scn.robots:
+        path = out / f"can-robot{r.id}.log"
+        if not path.is_file():
+            continue
+        topic = f"/can/robot{r.id}"
+        with open(path) as f:
+            for line in f:
+                m = _CAN_LINE.match(line)
+                if m is None:
+                    continue
+                ts, arb_hex, data_hex = float(m.group(1)), m.group(3), m.group(4)
+                arb, data = int(arb_hex, 16), bytes.fromhex(data_hex)
+                ext = len(arb_hex) > 3
+                try:
+                    name, node, sig = cc.decode(can.Message(arbitration_id=arb, data=data,
+                                                            is_extended_id=ext), verify_crc=False)
+                except Exception:           # not one of the DBC's frames, or malformed
+                    name, node, sig = "", None, {}
+                t = (ts - wall0) * speed - t0
+                msgs.append((records.log_time(max(t, 0.0)), topic, records.can_frame_msg(
+                    t, arb, ext, data_hex, name, node, sig)))
+    return msgs
+
+
+def write_run_mcap(out: Path, scn, recs: DirRecords | None = None, events=(), faults=(),
+                   can: bool = True) -> Path:
     """The launch's ``run.mcap``: every process's streamed messages (all segments) in log-time
-    order, plus ``/faults`` from the launcher's events and fault entries."""
+    order, ``/faults`` from the launcher's events and fault entries, and (``can``)
+    ``/can/robot<N>`` from the launcher's candump logs: about 20 us a frame, 3 s for
+    paper-static, so a launch with ``--no-figures`` leaves them to ``formation report``."""
     out = Path(out)
     recs = recs or DirRecords(out)
     o = _Out(out / (RUN_FILE + ".tmp"))
     o.channel("/faults")
     msgs = [(ns, topic, data) for topic, lst in recs.topics.items() for ns, data in lst]
     msgs += _event_msgs(events, faults)
+    if can:
+        msgs += can_msgs(out, scn)
     o.write_all(msgs)
     o.close({"scenario": scn.name, "source": "formation launch",
              "segments": ",".join(p.name for segs in recs.files.values() for p in segs)})

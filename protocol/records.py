@@ -22,6 +22,7 @@ Channels (topic -> schema):
 ``/scene``                 foxglove.SceneUpdate       obstacles, bodies, goal, slots (10 Hz)
 ``/status``                formation.Status           mode changes, holds, overruns
 ``/faults``                formation.Fault            injected faults and process events
+``/can/robot<N>``          formation.CanFrame         robot N's CAN frames (launch only)
 =========================  =========================  =====================================
 
 Cost on a 100 Hz loop: :class:`StreamWriter` writes Message records itself (one
@@ -107,6 +108,12 @@ SCHEMAS: dict[str, dict] = {
         "process": {"type": "string"}, "t": {"type": "number"}, "mode": {"type": "string"},
         "reason": {"type": "string"}, "overruns": {"type": ["integer", "null"]},
         "counters": {"type": "object"}}, "A process's state: on change and about once a second"),
+    "formation.CanFrame": _obj("formation.CanFrame", {
+        "t": {"type": "number"}, "id": {"type": "integer"}, "extended": {"type": "boolean"},
+        "data": {"type": "string"}, "name": {"type": "string"},
+        "node": {"type": ["integer", "null"]}, "signals": {"type": "object"}},
+        "One CAN frame as the launcher's logger saw it (data in hex), decoded with "
+        "protocol/formation.dbc where it is one of its frames (name empty otherwise)"),
     "formation.Fault": _obj("formation.Fault", {
         "t": _NUM_OR_NULL, "what": {"type": "string"}, "process": {"type": "string"},
         "pid": {"type": ["integer", "null"]}}, "An injected fault or a process event"),
@@ -129,6 +136,8 @@ def schema_of(topic: str) -> str:
     m = re.fullmatch(r"/robot(\d+)/\w+", topic)
     if m:
         return robot_topics(int(m.group(1)))[topic]
+    if re.fullmatch(r"/can/\w+", topic):
+        return "formation.CanFrame"
     return GLOBAL_TOPICS[topic]
 
 
@@ -179,6 +188,12 @@ def control_msg(k: int, t: float, tau_right: float, tau_left: float, s1: float, 
     return _nulls(_CONTROL_FMT % (k, t, tau_right, tau_left, s1, s2, v_ref, w_ref, v_est, w_est,
                                   formation_error, tracking_error, leader_age_ms, mode,
                                   "true" if done else "false")).encode()
+
+
+def can_frame_msg(t: float, arb: int, extended: bool, data_hex: str, name: str, node,
+                  signals: dict) -> bytes:
+    return json_msg({"t": t, "id": arb, "extended": extended, "data": data_hex, "name": name,
+                     "node": node, "signals": signals})
 
 
 def json_msg(obj) -> bytes:

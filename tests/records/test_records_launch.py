@@ -81,6 +81,23 @@ def test_launch_streams_every_process_and_merges_run_mcap(procs, tmp_path):
     assert s["/tf"]["n"] == s["/robot1/pose"]["n"]
     assert 0.9 * 15.0 * 10 <= s["/scene"]["n"] <= 15.5 * 10 + 2
     assert {st["process"] for st in s["/status"]["msgs"]} == {"plant", "robot1", "robot2", "robot3"}
+    # /can/robot<N> (written by `formation report` or a launch with figures): every logged
+    # frame, DBC-decoded, on the scenario clock (the logs' wall stamps via wall_epoch)
+    import collections
+    import json as _json
+
+    from formation.run_records import can_msgs
+    from formation.scenario import load as _load
+    cm = can_msgs(out, _load(scn))
+    for rid in (1, 2, 3):
+        mine = [_json.loads(d) for _, topic, d in cm if topic == f"/can/robot{rid}"]
+        assert len(mine) == len((out / f"can-robot{rid}.log").read_text().splitlines())
+        kinds = collections.Counter((q["name"], q["node"]) for q in mine)
+        for node in (2 * rid, 2 * rid + 1):
+            for name in ("Set_Input_Torque", "Get_Encoder_Estimates"):
+                assert kinds[(name, node)] >= 0.9 * ticks, (name, node, kinds[(name, node)])
+        torque_t = [q["t"] for q in mine if q["name"] == "Set_Input_Torque"]
+        assert -2.0 < min(torque_t) and max(torque_t) < m["sim_time"] + 1.0, (min(torque_t), max(torque_t))
     # the merge reads the streams: the same trajectory as the .npz copies give
     from formation.launch import merge
     from formation.scenario import load
