@@ -22,11 +22,8 @@ import threading
 import numpy as np
 
 from formation.core.agent import State
+from formation.core.angles import wrap
 from formation.core.leader_estimate import ACCEPTED, PoseGate, PoseLimits, predict
-
-
-def wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _dead(e: float, band: float) -> float:

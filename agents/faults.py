@@ -9,9 +9,8 @@
   Poses are offered from the Zenoh callback thread and moved through the link by the
   loop at each tick (push with the receive time, pop_ready); every rejected kind is
   logged once through :class:`Rejects` (``rej_leader_pose_<kind>``), a resync once.
-* :class:`Rejects`: rejected input (garbage on a Zenoh key, wrong schema version, NaN/inf,
-  CAN frames with a wrong DLC or unknown id, ...) counted per source and kind, one log
-  line per kind, never an exception.
+* :class:`Rejects` (re-exported from protocol.rejects): rejected input counted per source
+  and kind, one log line per kind, never an exception.
 * :class:`SafeStop`, :class:`VelocityPredictor` (re-exported from the core,
   formation.core.safe_stop): the controlled stop and the torque-driven (v, w) prediction.
 * :func:`agent_at`: the control core started from a given pose (a robot restarted mid-run
@@ -24,14 +23,12 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
-import sys
-import threading
 
 from formation.core.agent import Agent, State
 from formation.core.leader_estimate import ACCEPTED, LeaderEstimate, PoseLimits
 from formation.core.link import Link, LinkSpec, link_seed  # noqa: F401 (re-exported)
 from formation.core.safe_stop import SafeStop, VelocityPredictor  # noqa: F401 (re-exported)
-
+from protocol.rejects import Rejects  # noqa: F401 (re-exported)
 
 
 class LeaderLink:
@@ -92,51 +89,10 @@ class LeaderLink:
         return c
 
 
-class Rejects:
-    """Per-kind counters of rejected input, one log line per (source, kind)."""
-
-    def __init__(self, prog: str, stream=None):
-        self.prog = prog
-        self.stream = stream
-        self.counts: dict[str, int] = {}
-        self.logged: set[str] = set()
-        self.lock = threading.Lock()
-
-    def reject(self, source: str, kind: str, detail: str = "") -> None:
-        key = f"rej_{source}_{kind}"[:64]
-        with self.lock:
-            n = self.counts.get(key, 0) + 1
-            self.counts[key] = n
-        if n == 1:
-            try:
-                print(f"{self.prog}: rejected {source} input ({kind}): {detail[:160]} "
-                      "(counted; logged once per kind)", file=self.stream or sys.stderr, flush=True)
-            except Exception:
-                pass
-
-    def event(self, source: str, kind: str, detail: str = "") -> None:
-        """Log a notable (not rejected) event once per (source, kind); not counted here
-        (the component that had it counts it)."""
-        key = f"evt_{source}_{kind}"
-        with self.lock:
-            first = key not in self.logged
-            self.logged.add(key)
-        if first:
-            try:
-                print(f"{self.prog}: {source} {kind}: {detail[:200]} (logged once per kind)",
-                      file=self.stream or sys.stderr, flush=True)
-            except Exception:
-                pass
-
-    def snapshot(self) -> dict[str, int]:
-        with self.lock:
-            return dict(self.counts)
-
-
 def agent_at(scn, robot_id: int, pose: tuple[float, float, float], old: Agent | None = None) -> Agent:
     """The robot's control core as if its scenario start pose were ``pose``; a leader
-    keeps ``old``'s guide (planned once: rebuilding it in the control loop blocked the
-    loop 0.2 s per rebuild, the axes' watchdog tripped, and the robot rebuilt again)."""
+    keeps ``old``'s guide (planned once: planning it again in the control loop takes many
+    control periods, long enough for the axes' watchdog to trip and force another rebuild)."""
     robots = tuple(dataclasses.replace(r, start=tuple(float(x) for x in pose))
                    if r.id == robot_id else r for r in scn.robots)
     kw = {}

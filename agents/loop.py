@@ -9,7 +9,7 @@ and skips the missed ticks (it resumes at the first deadline still in the future
 never catching up in a burst).  The tick number ``k`` therefore jumps when ticks are
 skipped, so records stay aligned with the deadline grid.
 
-Statistics (:class:`LoopStats`), all in wall-clock milliseconds:
+Statistics (:class:`LoopTiming`), all in wall-clock milliseconds:
 
 * ``latency``: wake-up time minus deadline (how late each tick started);
 * ``jitter``: |actual period - nominal period| between consecutive wake-ups;
@@ -26,7 +26,7 @@ import numpy as np
 from formation.clock import Clock
 
 
-class LoopStats:
+class LoopTiming:
     """Per-tick timing samples in preallocated arrays (cheap on the hot path)."""
 
     def __init__(self, period: float, to_wall: Callable[[float], float], capacity: int = 1 << 16):
@@ -84,7 +84,7 @@ class FixedRateLoop:
         self.clock = clock
         self.period = float(period)
         self.t0 = float(t0) + float(phase)
-        self.stats = LoopStats(self.period, clock.to_wall)
+        self.stats = LoopTiming(self.period, clock.to_wall)
         self.k = 0
 
     def deadline(self, k: int) -> float:

@@ -47,10 +47,11 @@ import numpy as np
 
 from agents import faults, runtime
 from agents.estimator import NeighbourTable, neighbour_positions, quantised_filter
-from agents.loop import FixedRateLoop
+from agents.loop import FixedRateLoop, LoopTiming
 from formation.core.agent import Agent, State
 from formation.core.dynamics import body_velocity
 from formation.core.leader_estimate import LeaderEstimate
+from formation.core.neighbourhood import NEAR_EVERY, Neighbourhood
 from formation.core.params import RobotParams
 from formation.scenario import ScenarioError, load
 from formation.core.planner import HEARD_WITHIN
@@ -58,10 +59,11 @@ from protocol import can_codec as cc
 from protocol import keys
 from protocol import records
 from protocol.bus import send_burst
-from protocol.e2e import E2EReceiver, E2EStatus
+from protocol.e2e import E2EReceiver, E2EStatus, counter_age, next_counter
 from protocol.fault_bus import FaultBus
 from protocol.errors import ProtocolError
 from protocol.messages import LoopStats, Obstacles, Pose, Status
+from protocol.rejects import decode_or_reject
 from protocol.zenoh_config import AliveWatcher, declare_alive
 
 TWO_PI = 2.0 * math.pi
@@ -73,12 +75,18 @@ ARM_RETRY = 0.5             # wall s between re-sent arming requests
 POSE_TIMEOUT_TICKS = 10     # E2E timeout of the localisation fix, in control periods
 # The fix's counter check tolerates as many lost frames as its timeout does (a jump of up
 # to POSE_TIMEOUT_TICKS is OK; 11..14 are frames from the past, up to 4 back): loss is the
-# timeout's job, the counter catches repeats and reordering.  With max_delta 2, two lost
-# fixes in a row made the third WRONG_SEQUENCE and unused, so 30 % random loss held a
-# robot every few runs (3 lost-lost-wrong runs in a row reach the 10-tick timeout).
+# timeout's job, the counter catches repeats and reordering.  A smaller max_delta would
+# also throw away the first good fix after a short loss burst, so random loss would add
+# up to the timeout's hold long before the timeout's own limit is lost.
 POSE_MAX_DELTA = POSE_TIMEOUT_TICKS
 FATAL_AXIS_ERRORS = cc.AXIS_ERROR_ESTOP_REQUESTED
 HALTED_MODES = ("overload", "halted", "fault", "stopping")   # a leader does not wait for these
+# a neighbour heard only on the near keys whose pose is this old and whose predicted place
+# is outside the cells we subscribe to has left (or we have): not kept as a phantom
+NEAR_STALE = 3.0 * NEAR_EVERY            # ticks
+# FORMATION_POSES=all: every robot's pose at the full rate, as before issue 14 (benchmarks'
+# before/after figure only)
+POSES_ALL = "all"
 ENCODER_JUMP = 0.5          # m or rad of wheel travel between two bursts: not motion, a reset
 MODE_CODES = {"arming": 0, "run": 1, "hold": 2, "done": 3, "fault": 4, "stopping": 5,
               "overload": 6, "halted": 7}
@@ -143,7 +151,8 @@ class Robot:
         self.poses: NeighbourTable = NeighbourTable(scn)
         self.world: Obstacles | None = None
         self.t0: float | None = None
-        self.pub_pose = session.declare_publisher(keys.pose_key(team, robot_id))
+        # not delivered to our own subscriber of our own key (that one hears forgeries)
+        self.pub_pose = _declare_remote_publisher(session, keys.pose_key(team, robot_id))
         self.pub_status = session.declare_publisher(keys.status_key(team, robot_id))
         # leader poses through the scenario's impaired [link] into the core's estimate
         self.rejects = faults.Rejects(f"robot{robot_id}")
@@ -203,13 +212,37 @@ class Robot:
         self.slot = (None if self.leader_id is None else
                      (self.spec.separation, self.spec.bearing,
                       float(scn.robot.get("castor_offset", 0.0))))
+        # --- who we hear (issue 14, formation.core.neighbourhood): our leader, a leader's
+        # direct followers (it waits for them) and our own key (anything there is forged)
+        # at the full rate on robot/<id>/pose; everybody else on the near keys of the
+        # cells around us, every NEAR_EVERY-th tick
+        self.full_ids = {robot_id}
+        if self.leader_id is not None:
+            self.full_ids.add(self.leader_id)
+        if self.agent.role == "leader":
+            self.full_ids.update(self.agent.follower_slots or ())
+        self.all_poses = os.environ.get("FORMATION_POSES", "") == POSES_ALL
+        self.hood = None if self.all_poses else Neighbourhood.for_scenario(scn)
+        self.near_subs: dict = {}
+        self.near_cell = None
+        self.near_key = None
+        self.near_count = robot_id % NEAR_EVERY       # robots' near puts on different ticks
+        self.near_stale = NEAR_STALE * self.T
+        self.counters["rx_pose"] = 0                  # samples that reached our callbacks
+        self.counters["rx_near"] = 0
         # subscribe last: a sample may arrive at once, and its callback (on Zenoh's thread)
         # uses the state above (a pose in the middle of __init__ once hit a missing attribute)
-        self.sub_poses = session.declare_subscriber(keys.all_poses_key(team), self._on_pose)
+        if self.all_poses:
+            self.sub_poses = [session.declare_subscriber(keys.all_poses_key(team), self._on_pose)]
+        else:
+            self.sub_poses = [session.declare_subscriber(keys.pose_key(team, rid), self._on_pose)
+                              for rid in sorted(self.full_ids)]
+            self.update_neighbourhood(*self.spec.start[:2])
         self.sub_world = session.declare_subscriber(keys.obstacles_key(team), self._on_world)
 
     # --- Zenoh callbacks (zenoh threads) ------------------------------------------------
     def _on_pose(self, sample) -> None:
+        self.counters["rx_pose"] += 1
         try:
             p = Pose.decode(sample.payload)
             if keys.robot_id_from_key(sample.key_expr) != p.robot_id:
@@ -229,12 +262,71 @@ class Robot:
                     self.leader_rx_ages.append(self.clock.to_wall(now - p.stamp))
                     self.leader_rx.append((p.seq, now))
 
-    def _on_world(self, sample) -> None:
+    def _on_near(self, sample) -> None:
+        """A decimated pose on a cell around us: for the neighbour table only (the ones we
+        hear at the full rate are skipped before decoding)."""
+        self.counters["rx_near"] += 1
         try:
-            w = Obstacles.decode(sample.payload)
+            rid = keys.robot_id_from_key(sample.key_expr)
+            if rid in self.full_ids:
+                return
+            p = Pose.decode(sample.payload)
+            if rid != p.robot_id:
+                raise ProtocolError(f"pose of robot {p.robot_id} on key {sample.key_expr}",
+                                    "id_mismatch")
         except ProtocolError as e:
             self.counters["zenoh_errors"] += 1
-            self.rejects.reject("world", e.kind, str(e))
+            self.rejects.reject("pose", e.kind, str(e))
+            return
+        self.poses.offer(p, self.clock.now(), self.rejects)
+
+    def update_neighbourhood(self, x: float, y: float) -> None:
+        """Subscribe to the cells that came within the rule's square, then drop the ones
+        that left it (so there is no instant without the cells we need)."""
+        added, removed = self.hood.update(x, y)
+        for cell in sorted(added):
+            try:
+                self.near_subs[cell] = self.session.declare_subscriber(
+                    keys.near_cell_key(self.team, *cell), self._on_near)
+            except Exception:
+                self.counters["zenoh_errors"] += 1
+                self.hood.cells = self.hood.cells - {cell}
+                self.hood._bounds = None            # try again next tick
+        for cell in removed:
+            sub = self.near_subs.pop(cell, None)
+            if sub is not None:
+                try:
+                    sub.undeclare()
+                except Exception:
+                    pass
+        if added or removed:
+            self.counters["near_resubscribes"] = self.counters.get("near_resubscribes", 0) + 1
+
+    def neighbours_now(self, now: float):
+        """(K, 2) positions of the other robots now for the safety filter; a neighbour
+        heard only on the near keys that is stale and predicted outside our cells is
+        forgotten (it left; its pose gate stays, so it is checked as before on return)."""
+        with self.poses.lock:
+            others = [p for rid, p in self.poses.items() if rid != self.rid]
+        pts = neighbour_positions(others, now)
+        hood = self.hood
+        if hood is not None:
+            gone = [p.robot_id for i, p in enumerate(others)
+                    if p.robot_id not in self.full_ids and now - p.stamp > self.near_stale
+                    and not hood.covers(pts[i, 0], pts[i, 1])]
+            if gone:
+                with self.poses.lock:
+                    for rid in gone:
+                        self.poses.pop(rid, None)
+                self.counters["near_forgotten"] = self.counters.get("near_forgotten", 0) + len(gone)
+                keep = [i for i, p in enumerate(others) if p.robot_id not in gone]
+                pts = pts[keep]
+        return pts
+
+    def _on_world(self, sample) -> None:
+        w = decode_or_reject(Obstacles.decode, sample.payload, self.rejects, "world")
+        if w is None:
+            self.counters["zenoh_errors"] += 1
             return
         self.world = w
         if self.t0 is None:
@@ -338,7 +430,7 @@ class Robot:
             if counter is not None and tick_index is not None and f.initialised:
                 # ticks the burst is older than this tick (negative: this tick runs late
                 # and already sees the next tick's burst)
-                age = (tick_index - counter + 7) % 15 - 7
+                age = counter_age(counter, tick_index)
             if age:
                 self.counters["old_bursts"] += 1
             if right is not None:
@@ -396,16 +488,32 @@ class Robot:
     def publish_pose(self, now: float, own: State) -> None:
         # seq: the clock-grid tick index of the put (at least +1), so it stays monotone
         # across a restart of this process: a follower's leader estimate drops a seq not
-        # newer than the newest, and a restarted leader counting from 1 again was ignored
-        # until it passed its old self (4.7 s in the leader-restart test)
+        # newer than the newest, so a restarted leader counting from 1 again would be
+        # ignored until it passed its old self
         self.seq = max(self.seq + 1, math.floor(now / self.T))
         if self.loop is not None:
             self.pose_puts.append((self.seq, self.clock.now()))
         try:
-            self.pub_pose.put(Pose(self.rid, self.seq, now, own.x, own.y, own.theta,
-                                   own.v, own.w, self.mode).encode())
+            payload = Pose(self.rid, self.seq, now, own.x, own.y, own.theta,
+                           own.v, own.w, self.mode).encode()
+            self.pub_pose.put(payload)
         except Exception:
             self.counters["zenoh_errors"] += 1
+            return
+        hood = self.hood
+        if hood is None:
+            return
+        self.update_neighbourhood(own.x, own.y)
+        self.near_count -= 1
+        if self.near_count <= 0:
+            self.near_count = NEAR_EVERY
+            cell = hood.cell_of(own.x, own.y)
+            if cell != self.near_cell:
+                self.near_cell, self.near_key = cell, keys.near_key(self.team, self.rid, *cell)
+            try:
+                self.session.put(self.near_key, payload, allowed_destination=_REMOTE)
+            except Exception:
+                self.counters["zenoh_errors"] += 1
 
     def publish_status(self, now: float) -> None:
         self.status_seq += 1
@@ -448,7 +556,7 @@ class Robot:
         return "pose timeout"
 
     def send_can_status(self, done: bool) -> None:
-        self.can_counter = (self.can_counter + 1) % 15
+        self.can_counter = next_counter(self.can_counter)
         stats = self.loop.stats if self.loop is not None else None
         exec_s = 0.0
         if stats is not None and stats.n:
@@ -522,7 +630,7 @@ class Robot:
             ag.step(self.T, own, leader, obstacles, np.zeros((1, 2)))
         except Exception:
             pass
-        stats = __import__("agents.loop", fromlist=["LoopStats"]).LoopStats(self.T, self.clock.to_wall)
+        stats = LoopTiming(self.T, self.clock.to_wall)
         stats.add(0.0, 0.0, 0.0)
         stats.add(self.T, self.T, self.T)
         stats.summary()
@@ -662,8 +770,7 @@ class Robot:
                 obstacles = (np.asarray(w_.centers, float).reshape(-1, 2)
                              + np.asarray(w_.velocities, float).reshape(-1, 2) * dtw,
                              np.asarray(w_.radii, float), np.asarray(w_.velocities, float).reshape(-1, 2))
-                others = [p for rid, p in self.poses.items() if rid != self.rid]
-                neighbours = neighbour_positions(others, now)
+                neighbours = self.neighbours_now(now)
                 cmd = self.agent.step(t, own, leader, obstacles, neighbours,
                                       self.followers_heard(now))
                 if leader is not None:        # our own view of our slot error (eq. 22)
@@ -823,13 +930,31 @@ class Robot:
         try:
             self.write_files()
         finally:
-            for ent in (self.token, self.leader_watch, self.sub_poses, self.sub_world):
+            for ent in (self.token, self.leader_watch, *self.sub_poses,
+                        *self.near_subs.values(), self.sub_world):
                 try:
                     if ent is None:
                         continue
                     (ent.close if hasattr(ent, "close") else ent.undeclare)()
                 except Exception:
                     pass
+
+
+try:
+    from zenoh import Locality as _Locality
+    _REMOTE = _Locality.REMOTE
+except ImportError:                       # pragma: no cover
+    _REMOTE = None
+
+
+def _declare_remote_publisher(session, key: str):
+    """A publisher whose samples go to other sessions only (a robot's own subscriber of
+    its own key hears what others put there)."""
+    try:
+        import zenoh
+        return session.declare_publisher(key, allowed_destination=zenoh.Locality.REMOTE)
+    except (ImportError, AttributeError, TypeError):
+        return session.declare_publisher(key)
 
 
 def chain_depth(scn, robot_id: int) -> int:
@@ -860,7 +985,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     """``formation robot``: ScenarioError / UsageError propagate (one line, exit 2)."""
-    from formation.cli import UsageError
+    from protocol.errors import UsageError
     prog = f"robot{args.id}"
     scn = load(args.scenario)
     try:
@@ -922,8 +1047,8 @@ def register_cli(sub) -> None:
 
 
 def main(argv=None) -> int:
-    from formation.cli import main as cli_main
-    return cli_main(["robot", *(sys.argv[1:] if argv is None else argv)])
+    from formation.program import main as program_main
+    return program_main("robot", register_cli, argv)
 
 
 if __name__ == "__main__":

@@ -132,8 +132,8 @@ def open_zenoh(connect: list[str], listen: list[str] | None, mode: str = "peer",
 def open_zenoh_from_args(args):
     """The process's Zenoh session from --connect/--listen/--zenoh-mode/--allow-remote and,
     for the secure profile, --zenoh-ca/--zenoh-cert/--zenoh-key.  Option mistakes raise
-    formation.cli.UsageError (one line, exit 2)."""
-    from formation.cli import UsageError
+    protocol.errors.UsageError (one line, exit 2)."""
+    from protocol.errors import UsageError
     tls = [getattr(args, f"zenoh_{k}", None) for k in ("ca", "cert", "key")]
     mode = getattr(args, "zenoh_mode", "peer")
     remote = getattr(args, "allow_remote", False)

@@ -15,7 +15,7 @@ For each rate two child processes start together and run for the same wall time:
 
 Both run at the scheduling policy ``formation launch`` gives robot processes (SCHED_FIFO at
 ``formation.launch.RT_ROBOT``, falling back to SCHED_OTHER where not permitted;
-``--rt-priority 0`` for SCHED_OTHER).  Both record wake-up times in :class:`agents.loop.LoopStats`, so jitter
+``--rt-priority 0`` for SCHED_OTHER).  Both record wake-up times in :class:`agents.loop.LoopTiming`, so jitter
 (|actual period - T| between consecutive wake-ups), latency and overruns are computed by the
 same code.  The figure is the ratio robot p99 jitter / bare p99 jitter.
 """
@@ -37,15 +37,15 @@ def _robot_tick_body():
     import numpy as np
 
     from formation.core.agent import Agent, State
-    from formation.core.world import Obstacles
+    from formation.core.world import World
     from formation.scenario import load
     from protocol import can_codec as cc
-    from protocol.e2e import E2EReceiver
+    from protocol.e2e import E2EReceiver, counter_at
     from protocol.messages import Pose
 
     scn = load(ROOT / "scenarios" / "paper-static.toml")
     agent = Agent.from_scenario(scn, 2)
-    world = Obstacles.from_scenario(scn)
+    world = World.from_scenario(scn)
     lead0 = scn.robot_by_id(1).start
     own0 = scn.robot_by_id(2).start
     left, right = cc.axis_nodes(2)
@@ -56,7 +56,7 @@ def _robot_tick_body():
     def body(k: int) -> None:
         t = k * T
         frames = (cc.encoder_estimates(left, 0.01 * k, 0.5), cc.encoder_estimates(right, 0.01 * k, -0.5),
-                  cc.pose(2, own0[0], own0[1], own0[2], k % 15))
+                  cc.pose(2, own0[0], own0[1], own0[2], counter_at(k)))
         for f in frames[:2]:
             cc.decode(f)
         cc.decode_e2e(frames[2], rx, t)
@@ -81,7 +81,7 @@ def default_priority(prio: int | None) -> int:
 
 def child(kind: str, rate: float, duration: float, start_at: float, rt_priority: int = 0) -> dict:
     """Run one loop until ``duration`` wall s after the shared monotonic ``start_at``."""
-    from agents.loop import FixedRateLoop, LoopStats
+    from agents.loop import FixedRateLoop, LoopTiming
     from agents.runtime import set_realtime
     from formation.clock import RealClock
 
@@ -107,7 +107,7 @@ def child(kind: str, rate: float, duration: float, start_at: float, rt_priority:
         loop.run(lambda k, deadline: body(k), lambda: clock.now() >= t_end or stop.is_set())
         stats = loop.stats
     else:
-        stats = LoopStats(period, clock.to_wall)
+        stats = LoopTiming(period, clock.to_wall)
         k = 0
         while True:
             deadline = k * period

@@ -1,6 +1,13 @@
 """Scale: how many robots (plant + N robot processes at 100 Hz) this machine runs.
 
     python -m benchmarks.scale [--sizes 3,6,10,15,20,25] [--duration 60] [--out DIR]
+                               [--poses near|all|near,all] [--speed X] [--json FILE]
+
+Per size it also reports the pose samples received per robot per (clock) second
+(``rx_per_robot_per_s``, issue 14); ``--poses all`` runs the robots with every pose at
+the full rate (``FORMATION_POSES=all``, the rule before issue 14), ``near,all`` both in
+one run; ``--speed 0.25`` runs the same ticks and keys at a quarter of the CPU (where 1x
+overloads the machine and the senders skip ticks).
 
 For each N (upward, stopping at the first failure) the V formation
 ``formation.generate.v_formation(N)`` is written as TOML and run with
@@ -74,8 +81,33 @@ def _thread_cpu(pid: int) -> dict[str, float]:
     return out
 
 
+def rx_rates(out: Path, n: int, rate_hz: float) -> dict:
+    """Pose samples that reached each robot's callbacks per second of its run (issue 14):
+    ``rx_pose`` (full-rate keys) + ``rx_near`` (the neighbourhood's cells), over the
+    loop's run time ((executed + skipped ticks) / rate).  Mean and max over the robots;
+    ``put_share``: the robots' executed ticks over all their ticks (below 1 the machine
+    was overloaded and the senders put less than they would)."""
+    per = {}
+    done = total = 0
+    for rid in range(1, n + 1):
+        try:
+            tj = json.loads((out / f"timing-robot{rid}.json").read_text())
+        except (OSError, ValueError):
+            continue
+        c = tj.get("counters", {})
+        loop = tj.get("loop") or {}
+        ticks = (loop.get("ticks") or 0) + (loop.get("skipped") or 0)
+        if ticks:
+            per[rid] = (c.get("rx_pose", 0) + c.get("rx_near", 0)) / (ticks / rate_hz)
+            done += loop.get("ticks") or 0
+            total += ticks
+    vals = list(per.values())
+    return {"mean": sum(vals) / len(vals) if vals else None, "max": max(vals) if vals else None,
+            "put_share": done / total if total else None, "per_robot": per}
+
+
 def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: str = "pub_rx",
-             scn=None) -> dict:
+             scn=None, poses: str = "near", speed: float = 1.0) -> dict:
     scn = scn or v_formation(n, duration=duration)
     if rate_hz != scn.control["rate_hz"]:
         scn = scn.override(control={"rate_hz": rate_hz})
@@ -83,16 +115,24 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
     toml = out / f"{scn.name}.toml"
     toml.write_text(to_toml(scn))
     cmd = [sys.executable, "-m", "formation.cli", "launch", str(toml), "--out", str(out), "--no-figures"]
+    if speed != 1.0:                    # a slower clock: the same ticks and keys per clock s
+        cmd += ["--speed", repr(speed)]
     t_start = time.monotonic()
     # the machine's own noise in the same minute: a bare 100 Hz sleep loop at the robots'
     # scheduling policy, over the launch's start-up and run
     from benchmarks.loop_timing import default_priority
     bare = subprocess.Popen([sys.executable, "-m", "benchmarks.loop_timing", "--child", "bare",
-                             "--rate", repr(rate_hz), "--duration", repr(duration + 15.0),
+                             "--rate", repr(rate_hz), "--duration", repr(duration / speed + 15.0),
                              "--start-at", repr(time.monotonic() + 1.0),
                              "--rt-priority", str(default_priority(None))],
                             stdout=subprocess.PIPE, text=True, cwd=ROOT)
-    launcher = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    env = dict(os.environ)
+    if poses == "all":                  # every pose at the full rate (before issue 14)
+        env["FORMATION_POSES"] = "all"
+    else:
+        env.pop("FORMATION_POSES", None)
+    launcher = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                cwd=ROOT, env=env)
     ready = threading.Event()
     err_lines: list[str] = []
 
@@ -111,7 +151,7 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
     last_threads: dict[str, dict[str, float]] = {}
     t_ready = None
     settle = min(2.0, duration / 4)
-    timeout = duration + 120.0
+    timeout = duration / speed + 120.0
     try:
         while True:
             try:
@@ -198,7 +238,9 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
     }
     plant = ext.get("plant") or {}
     return {
-        "robots": n, "rate_hz": rate_hz, "duration_s": duration, "exit": rc,
+        "robots": n, "rate_hz": rate_hz, "duration_s": duration, "exit": rc, "poses": poses,
+        "speed": speed,
+        "rx_per_robot_per_s": rx_rates(out, n, rate_hz),
         "passed": all(checks.values()), "checks": checks,
         "overruns_total": overruns, "min_ticks": min(ticks) if ticks else 0, "expected_ticks": expect,
         "overruns_per_robot": {k: v.get("overruns") for k, v in ext.get("robots", {}).items()},
@@ -227,7 +269,8 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
 
 
 def search(sizes=(3, 6, 10, 15, 20, 25), duration: float = 60.0, out: Path | None = None,
-           age: str = "pub_rx", log=print, alongside_first=None, keep_going: bool = False) -> dict:
+           age: str = "pub_rx", log=print, alongside_first=None, keep_going: bool = False,
+           poses: str = "near", speed: float = 1.0) -> dict:
     """``alongside_first``: a callable run in a thread while the first size runs (the raw
     Zenoh baseline, so it sees the same machine load); its result is ``alongside``."""
     base = Path(out) if out else Path(tempfile.mkdtemp(prefix="bench-scale-"))
@@ -244,7 +287,8 @@ def search(sizes=(3, 6, 10, 15, 20, 25), duration: float = 60.0, out: Path | Non
             th = threading.Thread(target=target, daemon=True)
             th.start()
         try:
-            r = run_size(n, duration, base / f"n{n}", age=age)
+            sub = f"n{n}" if poses == "near" else f"n{n}-{poses}"
+            r = run_size(n, duration, base / sub, age=age, poses=poses, speed=speed)
         finally:
             if th is not None:
                 th.join()
@@ -278,7 +322,10 @@ def row_line(r: dict) -> str:
     a = r["pose_age_ms"]
     failed = [k for k, v in r["checks"].items() if not v]
     b = r.get("bare_loop_alongside") or {}
+    rx = r.get("rx_per_robot_per_s") or {}
     return (f"N={r['robots']:>3}  {'pass' if r['passed'] else 'FAIL'}  overruns {r['overruns_total']}  "
+            f"rx/robot/s ({r.get('poses', 'near')}) mean {_f(rx.get('mean'), '{:.0f}')} max {_f(rx.get('max'), '{:.0f}')} "
+            f"(ticks run {_f(rx.get('put_share'), '{:.0%}')})  "
             f"age p99 pub_rx/tick_rx/use/e2e {'/'.join(_f(a[k]['p99']) for k in AGES)} ms  "
             f"cpu/robot {_f(r['cpu_per_robot_mean'], '{:.1%}')}  plant {_f(r['cpu_plant'], '{:.1%}')}  "
             f"total {_f(r['cpu_total'], '{:.0%}')}  (robot by thread: "
@@ -295,9 +342,32 @@ def main(argv=None) -> int:
     ap.add_argument("--age", choices=AGES, default="pub_rx")
     ap.add_argument("--out", help="directory for the launch runs (default: a temporary directory)")
     ap.add_argument("--keep-going", action="store_true", help="run every size, past the first failure")
+    ap.add_argument("--poses", default="near",
+                    help="near (the neighbourhood rule, issue 14) | all (every pose at the full "
+                    "rate, as before) | near,all (both at every size, the same-run comparison)")
+    ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--speed", type=float, default=1.0,
+                    help="clock speed of the launches (e.g. 0.25: the same ticks per clock s at a "
+                    "quarter of the CPU, to compare receive loads where 1x overloads the machine)")
     a = ap.parse_args(argv)
-    res = search(tuple(int(s) for s in a.sizes.split(",")), a.duration,
-                 Path(a.out) if a.out else None, a.age, keep_going=a.keep_going)
+    modes = [m for m in a.poses.split(",") if m]
+    if not modes or any(m not in ("near", "all") for m in modes):
+        ap.error("--poses: near, all or near,all")
+    sizes = tuple(int(s) for s in a.sizes.split(","))
+    results = {}
+    for m in modes:
+        results[m] = res = search(sizes, a.duration, Path(a.out) if a.out else None, a.age,
+                                  keep_going=a.keep_going, poses=m, speed=a.speed)
+    if len(modes) > 1 or a.json:
+        for n in sizes:
+            cells = []
+            for m in modes:
+                row = next((r for r in results[m]["sizes"] if r["robots"] == n), None)
+                rx = (row or {}).get("rx_per_robot_per_s") or {}
+                cells.append(f"{m} {_f(rx.get('mean'), '{:.0f}')}")
+            print(f"N={n:>3}  pose samples received per robot per clock s (speed {a.speed:g}): {', '.join(cells)}")
+    if a.json:
+        Path(a.json).write_text(json.dumps(results, indent=2, default=str))
     print(f"largest passing N: {res['max_robots']}"
           + (f" (first failure at N={res['first_failure']})" if res["first_failure"] else ""))
     return 0

@@ -50,7 +50,7 @@ _MOVING = "darkviolet"
 
 
 def _usage(msg: str) -> Exception:
-    from .cli import UsageError
+    from protocol.errors import UsageError
     return UsageError(msg)
 
 

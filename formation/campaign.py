@@ -260,7 +260,9 @@ def table(results: list[dict]) -> str:
 
 
 def run(args) -> int:
-    from .cli import EXIT_SAFETY, UsageError
+    from protocol.errors import UsageError
+
+    from .cli import EXIT_SAFETY
     scn = load(args.scenario)
     if args.runs < 1 or (args.speed is not None and not (0 < args.speed <= 4)):
         raise UsageError("--runs must be >= 1 and --speed in (0, 4]")

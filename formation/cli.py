@@ -13,11 +13,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from .scenario import ScenarioError, load
+from protocol.errors import UsageError  # noqa: F401  (re-exported: `from formation.cli import UsageError`)
 
-
-class UsageError(Exception):
-    """A command-line mistake: printed as one line, exit status 2."""
+from .program import run_parsed
+from .scenario import load
 
 
 EXIT_SAFETY = 3
@@ -122,40 +121,34 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-# Other modules add subcommands here: each entry is a function(subparsers) that adds a
-# parser and sets `func`.  Kept as a list so the launch/plant/robot commands live in
-# their own modules.
+# The modules of the other subcommands: each has register_cli(subparsers), which adds a
+# parser and sets `func`.  A module that does not import is a broken install: one line
+# naming it, exit 1, never a command that silently is not there.
+COMMAND_MODULES = ("formation.sweep", "formation.campaign", "formation.launch", "agents.robot",
+                   "plant.process", "formation.animate", "formation.rebuild", "formation.worlds")
 _EXTRA_COMMANDS: list = []
 
 
-def _register_optional() -> None:
-    for mod in ("formation.sweep", "formation.campaign", "formation.launch", "agents.robot",
-                "plant.process", "formation.animate", "formation.rebuild", "formation.worlds"):
+def _register_commands() -> None:
+    import importlib
+    for mod in COMMAND_MODULES:
         try:
-            module = __import__(mod, fromlist=["register_cli"])
-        except ImportError:
-            continue
-        reg = getattr(module, "register_cli", None)
-        if reg is not None and reg not in _EXTRA_COMMANDS:
+            module = importlib.import_module(mod)
+        except ImportError as e:
+            raise SystemExit(f"formation: error: the {mod} command does not import: {e}") from None
+        reg = module.register_cli
+        if reg not in _EXTRA_COMMANDS:
             _EXTRA_COMMANDS.append(reg)
 
 
 def main(argv: list[str] | None = None) -> int:
-    _register_optional()
+    _register_commands()
     parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (ScenarioError, UsageError) as e:
-        print(f"formation: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("formation: interrupted", file=sys.stderr)
-        return 130
+    return run_parsed(parser.parse_args(argv))
 
 
 if __name__ == "__main__":
-    # run the imported module's main, so that UsageError raised by a subcommand (which
-    # imports formation.cli) is the class main catches, not __main__'s copy of it
+    # the imported module's main: subcommands that import formation.cli (check_size,
+    # output_dir) then share its one copy, not __main__'s
     from formation.cli import main as _main
     sys.exit(_main())

@@ -54,7 +54,7 @@ def add_argument(p) -> None:
 
 
 def check_port(port: int) -> int:
-    from .cli import UsageError
+    from protocol.errors import UsageError
     if not 0 <= port <= 65535:
         raise UsageError(f"--foxglove {port}: a port is 0..65535 (0 = pick a free one)")
     return port
@@ -92,7 +92,7 @@ class Server:
     protocol.records).  ``log(topic, ns, data)`` is thread-safe (the SDK's)."""
 
     def __init__(self, topics: dict[str, str], port: int, name: str = "formation"):
-        from .cli import UsageError
+        from protocol.errors import UsageError
         check_port(port)
         try:
             import foxglove

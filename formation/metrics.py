@@ -17,14 +17,14 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from formation.core.angles import wrap
 from formation.report import Grid, grid_from_rows
 from formation.scenario import Scenario
 
 
 def wrap_angle(a: Any) -> np.ndarray:
-    """Wrap angles to (-pi, pi]."""
-    a = np.asarray(a, dtype=float)
-    w = np.mod(a + math.pi, 2 * math.pi) - math.pi     # [-pi, pi)
+    """Wrap angles to (-pi, pi] (an error of exactly pi counts as +pi)."""
+    w = wrap(np.asarray(a, dtype=float))                # [-pi, pi)
     return np.where(w == -math.pi, math.pi, w)
 
 

@@ -18,7 +18,9 @@ from pathlib import Path
 
 def run(args) -> int:
     from .animate import find_scenario
-    from .cli import UsageError, safety_exit
+    from protocol.errors import UsageError
+
+    from .cli import safety_exit
     from .launch import finish
     from .report import summary_table
     out = Path(args.dir)
@@ -59,5 +61,5 @@ def register_cli(sub) -> None:
     p = sub.add_parser("report", help="rebuild metrics, trajectory and figures of a launch dir")
     p.add_argument("dir", help="a `formation launch` output directory")
     p.add_argument("--scenario", help="the scenario file (default: found from the directory)")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures and run.mcap's /can channels")
     p.set_defaults(func=run)

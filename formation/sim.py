@@ -4,7 +4,7 @@ Per control tick k (t = k / rate_hz): each agent reads the true state of itself 
 leader and neighbours), computes wheel torques; then the plant integrates all robots over
 the tick.  Followers are stepped after their leaders (chain order) with the leader's state
 at the same instant.  The run ends at ``duration`` or once every robot has been at rest at
-its goal or slot for ``SETTLE`` seconds.
+its goal or slot for ``SETTLE`` seconds (formation.core.end_rule).
 
 ``skip(k, robot_id)`` (optional) models a robot that misses tick k, as an overrunning or
 frozen robot process does: it computes nothing and publishes no pose; the plant keeps
@@ -24,14 +24,14 @@ import numpy as np
 
 from .core.agent import Agent, State
 from .core.dynamics import Plant, watchdog_brake, wheel_speeds
+from .core.end_rule import SETTLE, EndRule  # noqa: F401  (SETTLE: formation.sim.SETTLE)
 from .core.planner import HEARD_WITHIN
 from .core.leader_estimate import LeaderEstimate, PoseLimits
 from .core.link import Link, LinkSpec, link_seed
 from .core.slot import SENSE_RANGE
-from .core.world import Obstacles, obstacle_rows
+from .core.world import World, obstacle_rows
 from .report import rows_from_grid
 
-SETTLE = 1.0    # s every robot must stay done before the run ends early
 CMD_FIELDS = ("tau_right", "tau_left", "x_ref", "y_ref", "theta_ref", "s1", "s2")
 STATE_FIELDS = ("x", "y", "theta", "v", "w")          # the plant's state columns
 
@@ -79,7 +79,7 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
         for agent in agents.values():
             configure(agent)
     plant = Plant.from_scenario(scn)
-    world = Obstacles.from_scenario(scn)
+    world = World.from_scenario(scn)
     n = len(ids)
     cmd_rec = np.zeros((n_ticks, n, len(CMD_FIELDS)))
     slot_rec = np.full((n_ticks, n, 2), np.nan)   # followers' commanded (contracted) slots
@@ -105,7 +105,7 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
     params = plant.params
     wd_timeout = scn.plant["watchdog_timeout"]
     wd_brake = scn.plant["watchdog_brake"]
-    settled_since: float | None = None
+    end = EndRule(rate)
     t0 = time.perf_counter()
     last_print = t0
     k = 0
@@ -156,12 +156,8 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
                 last_out[i], last_done[i] = out[i], cmd.done
         cmd_rec[k] = out
         state_rec[k] = s
-        if all_done:
-            settled_since = t if settled_since is None else settled_since
-            if t - settled_since >= SETTLE:
-                break
-        else:
-            settled_since = None
+        if end.update(k, all_done):
+            break
         tau = cmd_rec[k, :, :2]
         plant.step(tau, dt, t)
         if progress and (k & 255) == 0:

@@ -90,7 +90,7 @@ def plot(rows, latencies, drops, path: Path) -> None:
 
 
 def cmd_sweep(args) -> int:
-    from .cli import UsageError
+    from protocol.errors import UsageError
     try:
         latencies = [float(x) for x in args.latency.split(",")]
         drops = [float(x) for x in args.drop.split(",")]

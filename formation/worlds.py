@@ -216,7 +216,9 @@ def write(family: str, seeds, out: Path) -> list[Path]:
 
 
 def cmd_worlds(args) -> int:
-    from .cli import UsageError, output_dir
+    from protocol.errors import UsageError
+
+    from .cli import output_dir
     families = FAMILIES if args.family == "all" else (args.family,)
     if args.family != "all" and args.family not in FAMILIES:
         raise UsageError(f"worlds: unknown family {args.family!r} (one of {', '.join(FAMILIES)}, all)")

@@ -7,8 +7,8 @@ to ``<out>/plant-checkpoint.json`` at the truth rate (10 Hz, atomic replace, no 
 start time t0 and its tick index, physics step count, the true states of all robots and
 the world/truth sequence numbers.  The file is written by a background thread, never by
 the control loop: an ``os.replace`` over an existing file on ext4 forces the new data
-out to disk first (auto_da_alloc), and under other disk traffic that took up to 3.6 s
-here, long enough for every robot to call its feedback silent.  The loop only hands the
+out to disk first (auto_da_alloc), which under other disk traffic can take seconds, long
+enough for every robot to call its feedback silent.  The loop only hands the
 newest document to the writer (latest wins; one that was superseded before it was
 written is counted as ``checkpoint_superseded``), so the checkpoint may be one disk
 stall old.  A plant started with ``--resume`` reads it and goes on

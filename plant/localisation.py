@@ -6,9 +6,9 @@ from a generator seeded by the scenario seed (reproducible runs).
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
+
+from formation.core.angles import wrap
 
 
 class Localisation:
@@ -26,5 +26,5 @@ class Localisation:
         pose = np.array(state[:, :3], dtype=float)
         if self.noise > 0.0:
             pose += self.rng.normal(size=(self.n, 3)) * self.scale
-            pose[:, 2] = (pose[:, 2] + math.pi) % (2 * math.pi) - math.pi
+            pose[:, 2] = wrap(pose[:, 2])
         return pose

@@ -41,10 +41,9 @@ from pathlib import Path
 import numpy as np
 
 from agents import runtime
-from agents.faults import Rejects
 from formation.core.dynamics import Plant, wheel_speeds
 from formation.core.params import RobotParams
-from formation.core.world import Obstacles as World
+from formation.core.world import World
 from formation.scenario import ScenarioError, load
 from plant import checkpoint
 from plant.axis import Axis
@@ -53,8 +52,10 @@ from protocol import can_codec as cc
 from protocol import keys
 from protocol import records
 from protocol.bus import send_burst
+from protocol.e2e import counter_at
 from protocol.errors import ProtocolError
 from protocol.messages import Obstacles, Truth
+from protocol.rejects import Rejects
 from protocol.zenoh_config import AliveWatcher, declare_alive
 
 HEARTBEAT_PERIOD = 0.1      # s (clock)
@@ -301,10 +302,10 @@ class PlantProcess:
     def send_sensors(self, tick: int) -> None:
         """Encoder estimates and localisation fixes of the clock-grid tick ``tick``.
 
-        The fix's E2E alive counter is the tick index mod 15 (so +1 per frame, and a robot
-        can tell a burst of an earlier or later tick from the current one)."""
+        The fix's E2E alive counter is protocol.e2e.counter_at(tick) (+1 per frame, so a
+        robot can tell a burst of an earlier or later tick from the current one)."""
         pose = self.loc.measure(self.plant.state)
-        c = tick % 15
+        c = counter_at(tick)
         for i, rid in enumerate(self.ids):
             # one burst per robot (one datagram on the fallback bus), the fix last: it
             # ends the burst for the robot (agents.robot.Robot.drain_can)
@@ -461,7 +462,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     """``formation plant``: ScenarioError / UsageError propagate (one line, exit 2)."""
-    from formation.cli import UsageError
+    from protocol.errors import UsageError
     scn = load(args.scenario)
     if not args.speed > 0:
         raise UsageError("--speed must be > 0")
@@ -505,8 +506,8 @@ def register_cli(sub) -> None:
 
 
 def main(argv=None) -> int:
-    from formation.cli import main as cli_main
-    return cli_main(["plant", *(sys.argv[1:] if argv is None else argv)])
+    from formation.program import main as program_main
+    return program_main("plant", register_cli, argv)
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ with ``auto`` the SocketCAN name is tried first, then the fallback name.
 SocketCAN specifics (exercised for real in a VM: tests/vm/):
 
 * a channel that cannot be opened (no such interface, no CAN in the kernel) is one line,
-  :class:`formation.cli.UsageError` (exit 2), naming the channel and ``docker/vcan-setup.sh``;
+  :class:`protocol.errors.UsageError` (exit 2), naming the channel and ``docker/vcan-setup.sh``;
 * a link that goes down while open (``ip link set vcan2 down``) is no exception: the kernel
   reports ENETDOWN once on the socket, :class:`LinkSocketcanBus` turns that into "no frame",
   says so in one line on logger ``protocol.bus`` (and again when frames are back) and counts
@@ -144,8 +144,8 @@ def _setup_hint(channel: str) -> str:
 
 def open_socketcan(channel: str, **kw) -> LinkSocketcanBus:
     """A :class:`LinkSocketcanBus` on ``channel``; a channel that cannot be opened is one line
-    (``formation.cli.UsageError``, exit 2) instead of python-can's traceback."""
-    from formation.cli import UsageError
+    (``protocol.errors.UsageError``, exit 2) instead of python-can's traceback."""
+    from .errors import UsageError
     if not hasattr(socket, "AF_CAN") or SocketcanBus is can.BusABC:
         raise UsageError(f"SocketCAN channel {channel}: this Python/OS has no AF_CAN "
                          "(SocketCAN is Linux only); use --can-interface formation_udp")

@@ -50,6 +50,19 @@ def next_counter(counter: int) -> int:
     return (counter + 1) % COUNTER_MODULO
 
 
+def counter_at(tick: int) -> int:
+    """The alive counter of the frame a sender puts out on tick ``tick`` of the shared clock
+    grid (+1 per tick, so a receiver can tell an earlier or later tick's frame)."""
+    return tick % COUNTER_MODULO
+
+
+def counter_age(counter: int, tick: int) -> int:
+    """Ticks from the one ``counter`` was stamped on (counter_at) to ``tick``, the nearest
+    way round: -7..7 (negative: the frame is of a later tick)."""
+    half = COUNTER_MODULO // 2
+    return (tick - counter + half) % COUNTER_MODULO - half
+
+
 class E2EStatus(enum.Enum):
     OK = "ok"
     REPEATED = "repeated"

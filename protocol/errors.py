@@ -1,4 +1,6 @@
-"""The protocol's one exception type: every decode/encode failure raises ProtocolError."""
+"""The exceptions every layer may raise, in the bottom package so that none imports
+upwards for them: ProtocolError (every decode/encode failure) and UsageError (an option
+or set-up mistake, one line on stderr and exit status 2; formation.program)."""
 
 
 class ProtocolError(ValueError):
@@ -11,3 +13,7 @@ class ProtocolError(ValueError):
     def __init__(self, message: str, kind: str = "invalid"):
         super().__init__(message)
         self.kind = kind
+
+
+class UsageError(Exception):
+    """A command-line or set-up mistake: printed as one line, exit status 2."""

@@ -4,6 +4,10 @@ Layout (``<team>`` is a single key chunk, ``<id>`` a robot id as a decimal integ
 
     formation/<team>/robot/<id>/pose        Pose      (protocol.messages.Pose)
     formation/<team>/robot/<id>/status      Status    (protocol.messages.Status)
+    formation/<team>/robot/<id>/near/<cx>/<cy>
+                                            Pose, decimated (every NEAR_EVERY-th tick), on
+                                            the coarse spatial cell (cx, cy) the robot is in
+                                            (formation.core.neighbourhood; issue 14)
     formation/<team>/world/obstacles        Obstacles (protocol.messages.Obstacles)
     formation/<team>/world/truth            Truth     (plant ground truth, for the recorder)
     formation/<team>/alive/robot/<id>       liveliness token of one robot process
@@ -26,6 +30,8 @@ WORLD_TOPICS = ("obstacles", "truth")
 
 _TEAM_RE = re.compile(r"[A-Za-z0-9_\-]{1,64}\Z")
 _ID_RE = re.compile(r"(0|[1-9][0-9]{0,9})\Z")
+_CELL_RE = re.compile(r"(0|-?[1-9][0-9]{0,9})\Z")
+MAX_CELL = 2**31 - 1
 MAX_ROBOT_ID = 2**31 - 1
 
 
@@ -58,6 +64,18 @@ def pose_key(team: str, robot_id: int) -> str:
     return robot_key(team, robot_id, "pose")
 
 
+def _check_cell(c: int) -> int:
+    if isinstance(c, bool) or not isinstance(c, int) or not -MAX_CELL <= c <= MAX_CELL:
+        raise ValueError(f"invalid cell index {c!r} (integer within +-{MAX_CELL})")
+    return c
+
+
+def near_key(team: str, robot_id: int, cx: int, cy: int) -> str:
+    """Robot ``robot_id``'s decimated pose stream on the cell (cx, cy) it is in; under
+    ``robot/<id>/**``, so the secure profile's ACL (robot N puts only its own keys) holds."""
+    return f"{team_prefix(team)}/robot/{check_robot_id(robot_id)}/near/{_check_cell(cx)}/{_check_cell(cy)}"
+
+
 def status_key(team: str, robot_id: int) -> str:
     return robot_key(team, robot_id, "status")
 
@@ -82,6 +100,11 @@ def alive_plant_key(team: str) -> str:
 
 def all_poses_key(team: str) -> str:
     return f"{team_prefix(team)}/robot/*/pose"
+
+
+def near_cell_key(team: str, cx: int, cy: int) -> str:
+    """Every robot's decimated pose stream on cell (cx, cy) (a neighbourhood subscription)."""
+    return f"{team_prefix(team)}/robot/*/near/{_check_cell(cx)}/{_check_cell(cy)}"
 
 
 def all_status_key(team: str) -> str:
@@ -109,8 +132,8 @@ def team_keys(team: str) -> str:
 
 class ParsedKey(NamedTuple):
     team: str
-    kind: str                 # "pose" | "status" | "obstacles" | "truth" | "alive_robot" | "alive_plant"
-    robot_id: int | None      # for pose/status/alive_robot
+    kind: str                 # "pose" | "status" | "near" | "obstacles" | "truth" | "alive_robot" | "alive_plant"
+    robot_id: int | None      # for pose/status/near/alive_robot
 
 
 def _bad(key: object, why: str) -> ProtocolError:
@@ -138,6 +161,13 @@ def parse_key(key: object) -> ParsedKey:
     rest = parts[2:]
     if len(rest) == 3 and rest[0] == "robot" and rest[2] in ROBOT_TOPICS:
         return ParsedKey(team, rest[2], _parse_id(k, rest[1]))
+    if len(rest) == 5 and rest[0] == "robot" and rest[2] == "near":
+        rid = _parse_id(k, rest[1])
+        if not (_CELL_RE.match(rest[3]) and _CELL_RE.match(rest[4])):
+            raise _bad(k, f"cell {rest[3]!r}/{rest[4]!r} is not two decimal integers")
+        if abs(int(rest[3])) > MAX_CELL or abs(int(rest[4])) > MAX_CELL:
+            raise _bad(k, "cell index out of range")
+        return ParsedKey(team, "near", rid)
     if len(rest) == 2 and rest[0] == "world" and rest[1] in WORLD_TOPICS:
         return ParsedKey(team, rest[1], None)
     if len(rest) == 3 and rest[0] == "alive" and rest[1] == "robot":
@@ -148,7 +178,7 @@ def parse_key(key: object) -> ParsedKey:
 
 
 def robot_id_from_key(key: object) -> int:
-    """Robot id of a pose/status/alive-robot key; ProtocolError(kind="bad_key") otherwise."""
+    """Robot id of a pose/status/near/alive-robot key; ProtocolError(kind="bad_key") otherwise."""
     p = parse_key(key)
     if p.robot_id is None:
         raise _bad(str(key), "key does not name a robot")

@@ -47,6 +47,14 @@ MAX_RADIUS = 1.0e6     # m
 MAX_LOOP_TIME = 1.0e4  # s (jitter, exec time)
 
 MODES = ("arming", "run", "hold", "stopping", "stopped", "done", "fault", "overload", "halted")
+_MODE_SET = frozenset(MODES)
+_POSE_KEYS = frozenset({"v", "k", "seq", "ts", "id", "x", "y", "th", "vel", "om", "mode"})
+_unpackb = msgpack.unpackb
+_new = object.__new__
+try:                                      # a Zenoh sample's payload (not a dependency here)
+    from zenoh import ZBytes as _ZBytes
+except ImportError:                       # pragma: no cover
+    _ZBytes = None
 
 
 # --- validation helpers (all raise ProtocolError) ---------------------------------------
@@ -232,6 +240,40 @@ class Pose(_Message):
     def state(self) -> tuple[float, float, float, float, float]:
         """(x, y, theta, v, w), e.g. ``State(*pose.state)``."""
         return (self.x, self.y, self.theta, self.v, self.w)
+
+    @classmethod
+    def decode(cls, data: Any) -> "Pose":
+        """Decode and validate; raises only ProtocolError.  Every robot decodes its
+        leader's pose 100 times a second (issue 14): a pose that is plainly valid (the
+        exact keys, floats in range, a known mode) is checked in one pass and built
+        without the constructor's re-validation (5-6 us instead of 15-21, timeit); anything else
+        goes the general way, which names what is wrong (the same kinds as before)."""
+        try:
+            b = data if type(data) is bytes else (
+                data.to_bytes() if type(data) is _ZBytes else payload_bytes(data))
+            if len(b) <= MAX_PAYLOAD:
+                d = _unpackb(b, raw=False, strict_map_key=False)
+                if type(d) is dict and d.keys() == _POSE_KEYS and d["v"] == SCHEMA_VERSION \
+                        and type(d["v"]) is int and d["k"] == "pose":
+                    rid, seq, ts = d["id"], d["seq"], d["ts"]
+                    x, y, th, vel, om = d["x"], d["y"], d["th"], d["vel"], d["om"]
+                    mode = d["mode"]
+                    if (type(rid) is int and 0 <= rid <= MAX_ROBOT_ID
+                            and type(seq) is int and 0 <= seq <= MAX_SEQ
+                            and type(ts) is float and 0.0 <= ts <= MAX_TIME
+                            and type(x) is float and -MAX_POS <= x <= MAX_POS
+                            and type(y) is float and -MAX_POS <= y <= MAX_POS
+                            and type(th) is float and -MAX_THETA <= th <= MAX_THETA
+                            and type(vel) is float and -MAX_V <= vel <= MAX_V
+                            and type(om) is float and -MAX_W <= om <= MAX_W
+                            and type(mode) is str and mode in _MODE_SET):
+                        p = _new(cls)
+                        p.__dict__.update(robot_id=rid, seq=seq, stamp=ts, x=x, y=y, theta=th,
+                                          v=vel, w=om, mode=mode)
+                        return p
+        except Exception:                 # the general path below says what is wrong
+            pass
+        return super().decode(data)
 
 
 # --- status -------------------------------------------------------------------------------

@@ -202,13 +202,13 @@ def router_config(listen: Sequence[str] = DEFAULT_ROUTER_LISTEN, connect: Sequen
 
 def open_session(config: zenoh.Config | None = None, **kw) -> zenoh.Session:
     """``zenoh.open(config or session_config(**kw))``.  A host without a usable /dev/shm
-    (Zenoh's shared-memory segment) is one line, ``formation.cli.UsageError`` (exit 2)."""
+    (Zenoh's shared-memory segment) is one line, ``protocol.errors.UsageError`` (exit 2)."""
     try:
         return zenoh.open(config if config is not None else session_config(**kw))
     except zenoh.ZError as e:
         if "shm" not in str(e).lower():
             raise
-        from formation.cli import UsageError
+        from .errors import UsageError
         why = str(e).split(" at /")[0]          # drop the Rust source location
         raise UsageError(f"Zenoh needs a writable /dev/shm (a tmpfs) and cannot use this "
                          f"host's ({why}): mount one, e.g. `mount -t tmpfs -o mode=1777 shm "

@@ -313,6 +313,9 @@ def test_acl_dict_scopes_each_identity_to_its_own_keys():
     assert ingress_puts("recorder") == set()
     ke = zenoh.KeyExpr
     assert not any(ke(k).intersects(ke(keys.pose_key(TEAM, 0))) for k in ingress_puts("robot-1"))
+    # issue 14: a robot's near keys (its decimated pose on its cell) are its own too
+    assert any(ke(k).includes(ke(keys.near_key(TEAM, 1, -3, 4))) for k in ingress_puts("robot-1"))
+    assert not any(ke(k).intersects(ke(keys.near_key(TEAM, 0, -3, 4))) for k in ingress_puts("robot-1"))
     # zenoh itself accepts the section (message names, flows)
     zenoh.Config.from_json5(json.dumps({"access_control": acl}))
 

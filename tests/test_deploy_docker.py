@@ -147,7 +147,7 @@ def test_compose_commands_parse():
     yaml = pytest.importorskip("yaml")
     from formation import cli
     doc = yaml.safe_load(COMPOSE.read_text())
-    cli._register_optional()
+    cli._register_commands()
     parser = cli.build_parser()
     for name, s in doc["services"].items():
         cmd = s["command"]

@@ -90,7 +90,7 @@ def test_can_channel_override():
 
 def test_plant_rejects_can_channel():
     from formation import cli
-    cli._register_optional()
+    cli._register_commands()
     with pytest.raises(UsageError, match="robot option"):
         args = cli.build_parser().parse_args(["plant", "scenarios/paper-static.toml",
                                               "--can-channel", "can0"])

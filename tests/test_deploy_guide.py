@@ -82,7 +82,7 @@ def _formation_lines(body: str) -> list[list[str]]:
 @pytest.mark.parametrize("block", CODE, ids=_id)
 def test_formation_command_lines_parse(block):
     from formation import cli
-    cli._register_optional()
+    cli._register_commands()
     parser = cli.build_parser()
     for argv in _formation_lines(block[3]):
         args = parser.parse_args(argv[1:])

@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 
+from .angles import wrap
 from .params import RobotParams
 
 
@@ -132,7 +133,7 @@ class Plant:
         s[:, 2] += s[:, 4] * dt + 0.5 * acc[:, 1] * dt * dt
         s[:, 3] += acc[:, 0] * dt
         s[:, 4] += acc[:, 1] * dt
-        s[:, 2] = (s[:, 2] + math.pi) % (2 * math.pi) - math.pi
+        s[:, 2] = wrap(s[:, 2])
 
     def _integrate_scalar(self, acc: list, dt: float) -> None:
         """The same integration as ``_integrate_vector``, robot by robot in plain
@@ -151,7 +152,7 @@ class Plant:
                 sy += vm * sin(thm)
             row[0] = x + h * sx
             row[1] = y + h * sy
-            row[2] = (th + w * dt + 0.5 * al * dt * dt + math.pi) % (2 * math.pi) - math.pi
+            row[2] = wrap(th + w * dt + 0.5 * al * dt * dt)
             row[3] = v + a * dt
             row[4] = w + al * dt
         self.state[:] = rows

@@ -3,13 +3,7 @@ from __future__ import annotations
 
 import math
 
-_PI = math.pi
-_TWO_PI = 2.0 * math.pi
-
-
-def wrap(a: float) -> float:
-    """Angle wrapped to [-pi, pi)."""
-    return (a + _PI) % _TWO_PI - _PI
+from .angles import wrap
 
 
 def tracking_error(x_r, y_r, th_r, x, y, th):

@@ -91,7 +91,7 @@ import math
 from dataclasses import dataclass
 
 from .agent import State
-from .kanayama import wrap
+from .angles import wrap
 
 SPEED_SLACK = 0.5         # share above the role's speed / turn-rate limit still plausible
 TIME_MARGIN = 0.05        # s added to the stamp difference (tick rounding, late ticks)

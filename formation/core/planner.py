@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 
-from .kanayama import wrap
+from .angles import wrap
 from .slot import barrier_filter, obstacles_near, robots_near, speed_bound
 from .world import obstacle_rows
 
@@ -133,7 +133,7 @@ class LeaderPlanner:
     def field(self, obstacles) -> tuple[float, float]:
         """Desired Cartesian velocity u (m/s) at the reference position (eq. 9 + vortex).
 
-        ``obstacles``: an ``Obstacles.at(t)`` tuple or its ``obstacle_rows``.  On the
+        ``obstacles``: a ``World.at(t)`` tuple or its ``obstacle_rows``.  On the
         guide (mode "guide") the attraction is toward the carrot down the guide and only
         the moving obstacles repel (step's barrier filter keeps off the static ones)."""
         c = self.cfg

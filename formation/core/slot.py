@@ -39,7 +39,7 @@ from __future__ import annotations
 import math
 from collections import deque
 
-from .kanayama import wrap
+from .angles import wrap
 from .world import obstacle_rows
 
 GAMMA = 1.5             # 1/s, barrier rate
@@ -321,7 +321,7 @@ class FollowerPlanner:
     def desired_velocity(self, motion, obstacles, neighbours) -> tuple[float, float]:
         """u = slot velocity + k_slot (slot - reference), then the safety filter.
 
-        ``obstacles``: an ``Obstacles.at(t)`` tuple or its ``obstacle_rows``;
+        ``obstacles``: a ``World.at(t)`` tuple or its ``obstacle_rows``;
         ``neighbours``: (K, 2) xy of the other robots, an array or a list of pairs.
         Obstacles and robots near the reference (per axis) each give one barrier
         condition; the conditions are applied in that order, each to the u left by the

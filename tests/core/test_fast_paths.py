@@ -4,17 +4,17 @@ from __future__ import annotations
 import numpy as np
 
 from formation.core.slot import FollowerPlanner
-from formation.core.world import Obstacles, obstacle_rows
+from formation.core.world import World, obstacle_rows
 from formation.scenario import SECTIONS
 from formation.sim import _neighbours
 
 
 def test_obstacle_rows_are_the_arrays_as_floats():
-    obs = Obstacles([[1.0, 2.0], [3.0, -4.0]], [0.5, 1.5], [[0.0, 0.0], [0.25, -0.5]]).at(2.0)
+    obs = World([[1.0, 2.0], [3.0, -4.0]], [0.5, 1.5], [[0.0, 0.0], [0.25, -0.5]]).at(2.0)
     rows = obstacle_rows(obs)
     assert rows == [(1.0, 2.0, 0.5, 0.0, 0.0), (3.5, -5.0, 1.5, 0.25, -0.5)]
     assert obstacle_rows(rows) is rows
-    assert obstacle_rows(Obstacles([], [], []).at(0.0)) == []
+    assert obstacle_rows(World([], [], []).at(0.0)) == []
 
 
 def test_safety_filter_same_for_arrays_and_lists():

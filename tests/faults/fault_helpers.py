@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from protocol import keys
-from protocol.errors import ProtocolError
 from protocol.messages import Obstacles, Status, Truth
+from protocol.rejects import decode_or_reject
 from protocol.zenoh_config import AliveWatcher, free_tcp_port, open_session, peer_config
 from stack_helpers import ROOT, formation_cmd, pid_alive
 
@@ -82,27 +82,24 @@ class Stack:
 
     # --- observation -----------------------------------------------------------------------
     def _on_status(self, sample) -> None:
-        try:
-            st = Status.decode(sample.payload)
-        except ProtocolError:
+        st = decode_or_reject(Status.decode, sample.payload, None, "status")
+        if st is None:
             return
         with self.cond:
             self.status.setdefault(st.robot_id, []).append((time.monotonic(), st))
             self.cond.notify_all()
 
     def _on_truth(self, sample) -> None:
-        try:
-            tr = Truth.decode(sample.payload)
-        except ProtocolError:
+        tr = decode_or_reject(Truth.decode, sample.payload, None, "truth")
+        if tr is None:
             return
         with self.cond:
             self.truth.append((time.monotonic(), tr))
             self.cond.notify_all()
 
     def _on_world(self, sample) -> None:
-        try:
-            w = Obstacles.decode(sample.payload)
-        except ProtocolError:
+        w = decode_or_reject(Obstacles.decode, sample.payload, None, "world")
+        if w is None:
             return
         with self.cond:
             if self.t0 is None:

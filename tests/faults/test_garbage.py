@@ -25,6 +25,15 @@ def _pose_dict(**kw):
     return d
 
 
+def near_cell_of_leader(s) -> str:
+    """The near-key selector of the cell robot 1 is in now (from the plant's truth)."""
+    from formation.core.neighbourhood import Neighbourhood
+    with s.cond:
+        tr = s.truth[-1][1]
+    x, y = tr.states[list(tr.robot_ids).index(1)][:2]
+    return keys.near_cell_key(s.team, *Neighbourhood.for_scenario(s.scn).cell_of(x, y))
+
+
 def test_garbage_is_rejected_counted_per_kind_and_logged_once(procs, tmp_path):
     from agents.runtime import open_can
     s = Stack(procs, tmp_path, scenario(tmp_path))
@@ -39,7 +48,11 @@ def test_garbage_is_rejected_counted_per_kind_and_logged_once(procs, tmp_path):
             "not_finite": (pose1, msgpack.packb(_pose_dict(x=math.nan))),
             "bad_schema": (pose1, msgpack.packb({"v": 1, "k": "pose", "seq": 1})),
             "id_mismatch": (pose1, Pose(2, 1, 1.0, 0, 0, 0, 0, 0, "run").encode()),
-            "bad_key": (f"formation/{team}/robot/x1/pose", Pose(1, 1, 1.0, 0, 0, 0, 0, 0, "run").encode()),
+            # robots hear only their leader's, followers' and own pose keys and the near keys
+            # of the cells around them (issue 14): a bad robot chunk on the near key of the
+            # leader's cell, which every robot of this team subscribes to
+            "bad_key": (near_cell_of_leader(s).replace("/*/", "/x1/"),
+                        Pose(1, 1, 1.0, 0, 0, 0, 0, 0, "run").encode()),
         }
         world = keys.obstacles_key(team)
         for _ in range(N):

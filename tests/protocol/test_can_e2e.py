@@ -131,3 +131,11 @@ def test_decode_e2e_random_payloads(arb, data):
         return
     assert st_ in (E2EStatus.OK, E2EStatus.WRONG_CRC)
     assert (sig is not None) == (st_ is E2EStatus.OK)
+
+
+def test_counter_of_a_tick_and_its_age():
+    from protocol.e2e import counter_age, counter_at
+    for k in range(40):
+        assert counter_at(k + 1) == next_counter(counter_at(k))
+        for back in range(-7, 8):
+            assert counter_age(counter_at(k - back), k) == back

@@ -66,3 +66,23 @@ def test_robot_id_from_world_key_is_error():
 def test_builders_validate(team, rid):
     with pytest.raises(ValueError):
         keys.pose_key(team, rid)
+
+
+def test_near_keys_issue_14():
+    """The decimated pose on a cell: under robot/<id>/** (the secure profile's ACL), one
+    selector per cell for every robot, negative cells, bad chunks rejected."""
+    import zenoh
+    from protocol.errors import ProtocolError
+    k = keys.near_key("t", 3, -2, 5)
+    assert k == "formation/t/robot/3/near/-2/5"
+    assert keys.parse_key(k) == ("t", "near", 3) and keys.robot_id_from_key(k) == 3
+    assert zenoh.KeyExpr(keys.robot_keys_of("t", 3)).includes(zenoh.KeyExpr(k))
+    assert zenoh.KeyExpr(keys.near_cell_key("t", -2, 5)).intersects(zenoh.KeyExpr(k))
+    assert not zenoh.KeyExpr(keys.near_cell_key("t", -2, 4)).intersects(zenoh.KeyExpr(k))
+    for bad in ("formation/t/robot/x1/near/0/0", "formation/t/robot/1/near/0/-0",
+                "formation/t/robot/1/near/a/0", "formation/t/robot/1/near/0"):
+        with pytest.raises(ProtocolError) as e:
+            keys.parse_key(bad)
+        assert e.value.kind == "bad_key"
+    with pytest.raises(ValueError):
+        keys.near_key("t", 1, 0.5, 0)

@@ -161,12 +161,17 @@ def test_a_sample_arriving_while_the_robot_is_built_is_handled():
     class EagerSession:                       # delivers one sample inside declare_subscriber
         def __init__(self, session, team):
             self._s, self._team = session, team
+            self.near = False
 
         def declare_subscriber(self, key, cb, *a, **kw):
             sub = self._s.declare_subscriber(key, cb, *a, **kw)
-            if key == keys.all_poses_key(self._team):
+            if key == keys.pose_key(self._team, 1):          # robot 2's leader, full rate
                 cb(Sample(keys.pose_key(self._team, 1),
                           Pose(1, 7, 0.0, 5.0, 5.0, 0.7, 0.0, 0.0, "run").encode()))
+            elif "/near/" in key and not self.near:           # a neighbour's near stream
+                self.near = True
+                cb(Sample(key.replace("*", "3"),
+                          Pose(3, 9, 0.0, 5.0, 5.0, 0.7, 0.0, 0.0, "run").encode()))
             return sub
 
         def __getattr__(self, name):
@@ -177,7 +182,8 @@ def test_a_sample_arriving_while_the_robot_is_built_is_handled():
     try:
         r = Robot(scn, 2, RealClock(), None, EagerSession(session, "unit-eager"), "unit-eager", None)
         assert r.poses[1].seq == 7 and r.counters["zenoh_errors"] == 0
-        for sub in (r.sub_poses, r.sub_world):
+        assert r.poses[3].seq == 9
+        for sub in (*r.sub_poses, *r.near_subs.values(), r.sub_world):
             sub.undeclare()
         if r.leader_watch is not None:
             r.leader_watch.close()
