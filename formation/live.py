@@ -16,6 +16,13 @@ anyway (nothing is added to the robots' loops):
                                                       formation error (from the truth, as
                                                       formation.metrics), mode; the rest null
 ``/status``                formation.Status           the robots' status samples (Zenoh)
+``/robot<N>/estimate``     foxglove.PoseInFrame       10 Hz, ``/robot<N>/reference`` too,
+``/robot<N>/loop``         formation.LoopTiming       ``/robot<N>/loop`` and ``/plant/state``
+``/plant/state``           formation.PlantState       (every batch): read from the streams
+                                                      the processes write anyway
+                                                      (``robot<N>.mcap``, ``plant.mcap``) as
+                                                      they grow, so up to their flush period
+                                                      (protocol.records.FLUSH_EVERY) late
 =========================  =========================  =====================================
 
 Same topics, schemas and message builders as the MCAP records (protocol.records,
@@ -43,7 +50,10 @@ from protocol import records
 
 HOST = "127.0.0.1"               # loopback only: never 0.0.0.0
 DEFAULT_PORT = 8765
-TOPICS_OF_LAUNCH = ("pose", "control")
+TOPICS_OF_LAUNCH = ("pose", "control", "estimate", "reference", "loop")
+FOLLOWED = ("estimate", "reference", "loop")   # from the robots' streams; plus /plant/state
+FOLLOW_EVERY = 0.25          # wall s between reads of the growing streams
+DECIMATE = 10                # per-tick topics of the streams: every 10th (10 Hz at 100 Hz)
 
 
 def add_argument(p) -> None:
@@ -66,7 +76,7 @@ def launch_topics(scn) -> dict[str, str]:
         for topic, schema in records.robot_topics(r.id).items():
             if topic.rsplit("/", 1)[1] in TOPICS_OF_LAUNCH:
                 topics[topic] = schema
-    for topic in ("/tf", "/scene", "/status"):
+    for topic in ("/tf", "/scene", "/status", "/plant/state"):
         topics[topic] = records.GLOBAL_TOPICS[topic]
     return topics
 
@@ -137,7 +147,7 @@ class LaunchView:
     listener (torque frames).  A callback that fails disables the view with one line (it
     must never disturb the run)."""
 
-    def __init__(self, scn, port: int):
+    def __init__(self, scn, port: int, out: Path | None = None):
         self.scn = scn
         self.server = Server(launch_topics(scn), port, name=f"formation launch {scn.name}")
         self.url = self.server.url
@@ -155,6 +165,35 @@ class LaunchView:
         self._node_role = cc.node_role
         self._sign = cc.WHEEL_SIGN
         self._tau_raw: dict[int, list[float]] = {}
+        self._stop = threading.Event()
+        self._follower = None
+        if out is not None:
+            self._follower = threading.Thread(target=self._follow, args=(Path(out),),
+                                              name="live-follow", daemon=True)
+            self._follower.start()
+
+    def _follow(self, out: Path) -> None:
+        """Forward what the processes' streams add (robot<N>*.mcap, plant*.mcap; a restarted
+        process's next segment is picked up as it appears) until stop()."""
+        tails: dict[Path, records.Tail] = {}
+        count: dict[str, int] = {}
+        while not self._stop.wait(FOLLOW_EVERY):
+            try:
+                for p in sorted(out.glob("*.mcap")):
+                    if p.name != "run.mcap" and p not in tails:
+                        tails[p] = records.Tail(p)
+                for tail in tails.values():
+                    for topic, ns, data in tail.poll():
+                        if topic.rsplit("/", 1)[-1] not in FOLLOWED and topic != "/plant/state":
+                            continue
+                        if not topic.endswith("/loop"):           # per tick: decimated
+                            k = count[topic] = count.get(topic, -1) + 1
+                            if k % DECIMATE:
+                                continue
+                        self.server.log(topic, ns, data)
+            except Exception as e:
+                self._fail("streams", e)
+                return
 
     def _fail(self, what: str, e: Exception) -> None:
         if not self.failed:
@@ -222,11 +261,14 @@ class LaunchView:
         self.tau[rid] = (raw[0], raw[1])
 
     def stop(self) -> None:
+        self._stop.set()
+        if self._follower is not None:
+            self._follower.join(timeout=2.0)
         self.server.stop()
 
 
-def start_launch_view(scn, port: int) -> LaunchView:
-    view = LaunchView(scn, port)
+def start_launch_view(scn, port: int, out: Path | None = None) -> LaunchView:
+    view = LaunchView(scn, port, out)
     print(f"formation launch: live view: {view.url} (Foxglove: Open connection > "
           "Foxglove WebSocket; layout docs/foxglove-layout.json)", file=sys.stderr, flush=True)
     return view

@@ -364,3 +364,50 @@ def read(path: Path) -> Iterator[tuple[str, str, int, bytes]]:
                     schemas[rec.id] = rec.name
         except (McapError, struct.error, ValueError, EOFError):
             return                     # truncated: what came before is whole
+
+
+class Tail:
+    """A stream file that is still being written, read as it grows: ``poll()`` returns the
+    (topic, log time ns, data) of the messages whole since the last call.  The records are
+    parsed by hand (magic, then opcode u8 + length u64 + body, as StreamWriter writes
+    them): the ``mcap`` readers want a finished or at least a seekable, fixed file."""
+
+    _MAGIC = b"\x89MCAP0\r\n"
+    _OP_CHANNEL = 0x04
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.offset = 0
+        self.buf = b""
+        self.topics: dict[int, str] = {}
+
+    def poll(self) -> list[tuple[str, int, bytes]]:
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self.offset)
+                new = f.read()
+        except OSError:
+            return []
+        self.offset += len(new)
+        buf = self.buf + new
+        i = 0
+        if self.offset == len(buf) and buf[:8] == self._MAGIC:       # the file's start
+            i = 8
+        out = []
+        while len(buf) - i >= 9:
+            op, n = buf[i], int.from_bytes(buf[i + 1:i + 9], "little")
+            if len(buf) - i - 9 < n:
+                break                              # not whole yet
+            body = buf[i + 9:i + 9 + n]
+            i += 9 + n
+            if op == _OP_MESSAGE and n >= 22:
+                cid = int.from_bytes(body[0:2], "little")
+                topic = self.topics.get(cid)
+                if topic is not None:
+                    out.append((topic, int.from_bytes(body[6:14], "little"), body[22:]))
+            elif op == self._OP_CHANNEL and n >= 8:
+                cid = int.from_bytes(body[0:2], "little")
+                ln = int.from_bytes(body[4:8], "little")
+                self.topics[cid] = body[8:8 + ln].decode("utf-8", "replace")
+        self.buf = buf[i:]
+        return out

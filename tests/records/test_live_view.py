@@ -40,8 +40,9 @@ def test_launch_serves_scene_and_poses_over_foxglove_websocket(procs, tmp_path):
         assert c.subprotocol in ("foxglove.sdk.v1", "foxglove.websocket.v1"), c.subprotocol
         channels = {}
         deadline = time.monotonic() + 30
-        want_topics = {"/scene", "/tf", "/status", *(f"/robot{r}/pose" for r in IDS),
-                       *(f"/robot{r}/control" for r in IDS)}
+        want_topics = {"/scene", "/tf", "/status", "/plant/state",
+                       *(f"/robot{r}/{name}" for r in IDS
+                         for name in ("pose", "control", "estimate", "reference", "loop"))}
         while not want_topics <= set(channels):
             assert time.monotonic() < deadline, channels
             m = c.recv()
@@ -57,7 +58,8 @@ def test_launch_serves_scene_and_poses_over_foxglove_websocket(procs, tmp_path):
         c.send_json({"op": "subscribe", "subscriptions": [
             {"id": i, "channelId": channels[t]["id"]} for i, t in subs.items()]})
         got: dict[str, dict] = {}
-        want = {"/scene", *(f"/robot{r}/pose" for r in IDS), *(f"/robot{r}/control" for r in IDS)}
+        want = {"/scene", "/plant/state", *(f"/robot{r}/{name}" for r in IDS
+                                            for name in ("pose", "control", "estimate", "reference"))}
         deadline = time.monotonic() + 60      # the plant's truth comes after readiness
         while not want <= set(got):
             assert time.monotonic() < deadline, sorted(got)
@@ -76,6 +78,10 @@ def test_launch_serves_scene_and_poses_over_foxglove_websocket(procs, tmp_path):
         for r in IDS:
             x, y, th = records.pose_of(got[f"/robot{r}/pose"])
             assert all(map(lambda v: abs(v) < 1e3, (x, y, th)))
+            # the robot's own estimate and reference, from its stream as it grows
+            for name in ("estimate", "reference"):
+                assert all(abs(v) < 1e3 for v in records.pose_of(got[f"/robot{r}/{name}"]))
+        assert sorted(got["/plant/state"]["ids"]) == sorted(IDS)
         for r in IDS:
             print(f"robot{r}: control", got[f"/robot{r}/control"])
         ents = {e["id"] for e in got["/scene"]["entities"]}

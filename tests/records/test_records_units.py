@@ -71,3 +71,23 @@ def test_simulate_writes_run_mcap_with_the_channels_and_a_pose_per_tick(tmp_path
     assert abs(x - last["x"]) < 1e-6 and abs(y - last["y"]) < 1e-6
     fe = [c["formation_error"] for c in s["/robot2/control"]["msgs"]]
     assert abs(np.sqrt(np.mean(np.square(fe))) - m["robots"]["2"]["formation_error_rms"]) < 1e-6
+
+
+def test_tail_reads_a_growing_stream_in_whole_records(tmp_path):
+    """The live view's reader: byte by byte the same messages as the finished file's."""
+    src = tmp_path / "robot1.mcap"
+    w = records.StreamWriter(src, records.robot_topics(1))
+    for k in range(30):
+        ns = k * 10_000_000
+        w.write("/robot1/estimate" if k % 2 else "/robot1/reference", ns,
+                records.pose_msg(ns, 0.1 * k, -0.2 * k, 0.01 * k))
+    w.close()
+    data = src.read_bytes()
+    grow = tmp_path / "grow.mcap"
+    tail = records.Tail(grow)
+    got = []
+    for end in list(range(0, len(data), 37)) + [len(data)]:    # cuts inside records, too
+        grow.write_bytes(data[:end])
+        got += tail.poll()
+    want = [(topic, ns, d) for topic, _, ns, d in records.read(src)]
+    assert got == want and len(got) == 30
