@@ -63,6 +63,7 @@ def _whole_suite() -> int:
     pytest = [str(PY), "-m", "pytest"]
     fast = [*pytest, "-m", "not slow", "-n", "2", "--ignore=tests/vm"]
     rcs = {}
+    slow = [*pytest, "-m", "slow", "--ignore=tests/vm"]
     if os.environ.get("FORMATION_VM") == "1":
         vm_log = ROOT / ".pytest-vm.log"
         with open(vm_log, "w") as log:
@@ -74,7 +75,8 @@ def _whole_suite() -> int:
         print(vm_log.read_text(), end="", flush=True)
     else:
         rcs["in-process"] = subprocess.call(fast, cwd=ROOT)
-    rcs["multi-process"] = subprocess.call([*pytest, "-m", "slow", "--ignore=tests/vm"], cwd=ROOT)
+        slow = slow[:-1]                 # the VM test is collected, and says why it skips
+    rcs["multi-process"] = subprocess.call(slow, cwd=ROOT)
     print("make.py test: " + ", ".join(f"{k} exit {v}" for k, v in rcs.items()), flush=True)
     return max(rcs.values())
 
