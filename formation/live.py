@@ -16,6 +16,10 @@ anyway (nothing is added to the robots' loops):
                                                       formation error (from the truth, as
                                                       formation.metrics), mode; the rest null
 ``/status``                formation.Status           the robots' status samples (Zenoh)
+``/faults``                formation.Fault            the launcher's own events (faults
+                                                      applied, exits, liveliness)
+``/can/robot<N>``          formation.CanFrame         every frame the launcher's CAN
+                                                      listener sees, DBC-decoded
 ``/robot<N>/estimate``     foxglove.PoseInFrame       10 Hz, ``/robot<N>/reference`` too,
 ``/robot<N>/loop``         formation.LoopTiming       ``/robot<N>/loop`` and ``/plant/state``
 ``/plant/state``           formation.PlantState       (every batch): read from the streams
@@ -40,6 +44,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 import sys
 import threading
@@ -49,6 +54,7 @@ from pathlib import Path
 from protocol import records
 
 HOST = "127.0.0.1"               # loopback only: never 0.0.0.0
+_ROBOT_CHANNEL = re.compile(r"robot(\d+)$")      # the CAN channel's robot (f<pid>-robot<N>)
 DEFAULT_PORT = 8765
 TOPICS_OF_LAUNCH = ("pose", "control", "estimate", "reference", "loop")
 FOLLOWED = ("estimate", "reference", "loop")   # from the robots' streams; plus /plant/state
@@ -76,8 +82,10 @@ def launch_topics(scn) -> dict[str, str]:
         for topic, schema in records.robot_topics(r.id).items():
             if topic.rsplit("/", 1)[1] in TOPICS_OF_LAUNCH:
                 topics[topic] = schema
-    for topic in ("/tf", "/scene", "/status", "/plant/state"):
+    for topic in ("/tf", "/scene", "/status", "/plant/state", "/faults"):
         topics[topic] = records.GLOBAL_TOPICS[topic]
+    for r in scn.robots:
+        topics[f"/can/robot{r.id}"] = records.schema_of(f"/can/robot{r.id}")
     return topics
 
 
@@ -147,8 +155,10 @@ class LaunchView:
     listener (torque frames).  A callback that fails disables the view with one line (it
     must never disturb the run)."""
 
-    def __init__(self, scn, port: int, out: Path | None = None):
+    def __init__(self, scn, port: int, out: Path | None = None, speed: float = 1.0):
         self.scn = scn
+        self.speed = float(speed)
+        self._truth_at: tuple[float, float] | None = None     # (scenario t, wall time) last
         self.server = Server(launch_topics(scn), port, name=f"formation launch {scn.name}")
         self.url = self.server.url
         self.rate = float(scn.control["rate_hz"])
@@ -163,6 +173,7 @@ class LaunchView:
         from protocol import can_codec as cc
         self._torque_cmd = 0x0E            # Set_Input_Torque (arbitration id = node << 5 | cmd)
         self._node_role = cc.node_role
+        self._decode = cc.decode
         self._sign = cc.WHEEL_SIGN
         self._tau_raw: dict[int, list[float]] = {}
         self._stop = threading.Event()
@@ -207,6 +218,7 @@ class LaunchView:
         try:
             if tr.t > 0:
                 self.t0 = tr.stamp - tr.t
+                self._truth_at = (tr.t, time.time())
             from .scene import scene_msg
             ns = records.log_time(tr.t)
             log = self.server.log
@@ -246,8 +258,23 @@ class LaunchView:
         except Exception as e:
             self._fail("status", e)
 
+    def on_event(self, ev: dict) -> None:
+        """A launcher event (formation.launch.supervisor): a fault applied, an exit, ..."""
+        if self.failed:
+            return
+        try:
+            t = ev.get("t")
+            self.server.log("/faults", records.log_time(max(0.0, t)) if t is not None else 0,
+                            records.json_msg({"t": t, "what": ev.get("what", ""),
+                                              "process": ev.get("process", ""),
+                                              "pid": ev.get("pid")}))
+        except Exception as e:
+            self._fail("event", e)
+
     def on_can(self, msg) -> None:
-        """A CAN frame the launcher's passive listener saw: keeps the last wheel torques."""
+        """A CAN frame the launcher's passive listener saw: /can/robot<N>, and the last
+        wheel torques for /robot<N>/control."""
+        self._log_can(msg)
         aid = msg.arbitration_id
         if aid & 0x1F != self._torque_cmd or len(msg.data) != 4:
             return
@@ -260,6 +287,27 @@ class LaunchView:
         raw[0 if side == "right" else 1] = tau
         self.tau[rid] = (raw[0], raw[1])
 
+    def _log_can(self, msg) -> None:
+        at = self._truth_at
+        if self.failed or at is None:           # no scenario clock before the plant's truth
+            return
+        try:
+            m = _ROBOT_CHANNEL.search(str(msg.channel or ""))
+            if m is None:
+                return
+            try:
+                name, node, sig = self._decode(msg, verify_crc=False)
+            except Exception:                   # not one of the DBC's frames
+                name, node, sig = "", None, {}
+            # the frame's wall stamp onto the scenario clock through the last truth sample
+            t = at[0] + (float(msg.timestamp) - at[1]) * self.speed
+            arb = msg.arbitration_id
+            self.server.log(f"/can/robot{m.group(1)}", records.log_time(max(0.0, t)),
+                            records.can_frame_msg(t, arb, bool(msg.is_extended_id),
+                                                  bytes(msg.data).hex().upper(), name, node, sig))
+        except Exception as e:
+            self._fail("can", e)
+
     def stop(self) -> None:
         self._stop.set()
         if self._follower is not None:
@@ -267,8 +315,8 @@ class LaunchView:
         self.server.stop()
 
 
-def start_launch_view(scn, port: int, out: Path | None = None) -> LaunchView:
-    view = LaunchView(scn, port, out)
+def start_launch_view(scn, port: int, out: Path | None = None, speed: float = 1.0) -> LaunchView:
+    view = LaunchView(scn, port, out, speed)
     print(f"formation launch: live view: {view.url} (Foxglove: Open connection > "
           "Foxglove WebSocket; layout docs/foxglove-layout.json)", file=sys.stderr, flush=True)
     return view

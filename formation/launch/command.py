@@ -57,7 +57,7 @@ def run(args) -> int:
     live = None
     if getattr(args, "foxglove", None) is not None:   # before any process (bad port: exit 2)
         from ..live import start_launch_view
-        live = start_launch_view(scn, args.foxglove, out)
+        live = start_launch_view(scn, args.foxglove, out, args.speed)
     return launch(args.scenario, out, speed=args.speed, router=args.router,
                   can_interface=args.can_interface, figures=not args.no_figures, quiet=args.quiet,
                   realtime=not args.no_realtime, on_exit=args.on_exit, respawn=args.respawn,

@@ -237,7 +237,8 @@ class _Launch:
         self.sup = Supervisor(self.scn, self.children, self.speed, self.quiet,
                               restart_args=lambda c: ["--resume"] if c.role == "plant" else [],
                               on_restart=lambda c: self.write_processes(),
-                              respawn=self.respawn, respawn_delay=self.respawn_delay)
+                              respawn=self.respawn, respawn_delay=self.respawn_delay,
+                              on_event=self.live.on_event if self.live is not None else None)
 
     def announce(self) -> None:
         if self.quiet:

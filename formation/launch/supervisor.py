@@ -32,7 +32,7 @@ class Supervisor:
 
     def __init__(self, scn, children: list[Child], speed: float, quiet: bool,
                  restart_args=None, on_restart=None, stream=sys.stderr,
-                 respawn: int = 0, respawn_delay: float = RESPAWN_DELAY):
+                 respawn: int = 0, respawn_delay: float = RESPAWN_DELAY, on_event=None):
         from ..scenario import process_fault_robot
         self.scn, self.children, self.speed, self.quiet = scn, children, speed, quiet
         self.respawn, self.respawn_delay = respawn, respawn_delay
@@ -52,13 +52,17 @@ class Supervisor:
         self.events: list[dict] = []
         self.exits: list[dict] = []                           # unplanned
         self.dead_unplanned: list[Child] = []
+        self.on_event = on_event                              # the live view's /faults
 
     def say(self, text: str) -> None:
         if not self.quiet:
             print(f"formation launch: {text}", file=self.stream, flush=True)
 
     def event(self, t: float | None, what: str, c: Child, **extra) -> None:
-        self.events.append({"t": _r(t), "what": what, "process": c.name, "pid": c.pid, **extra})
+        ev = {"t": _r(t), "what": what, "process": c.name, "pid": c.pid, **extra}
+        self.events.append(ev)
+        if self.on_event is not None:
+            self.on_event(ev)
 
     def next_due(self) -> float | None:
         due = [f["at"] for f, _ in self.pending] + [end for end, _, _ in self.active]

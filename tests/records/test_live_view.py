@@ -28,7 +28,9 @@ IDS = (1, 2, 3)
 
 @pytest.mark.slow
 def test_launch_serves_scene_and_poses_over_foxglove_websocket(procs, tmp_path):
-    scn = scenario(tmp_path, duration=10.0, name="live")
+    # a short SIGSTOP of robot 3: the launcher's event on /faults
+    scn = scenario(tmp_path, '[[process_faults]]\ntarget = "robot 3"\nkind = "stop"\n'
+                   'at = 2.0\nduration = 0.3\n', duration=10.0, name="live")
     out = tmp_path / "run"
     procs.watch(out)
     p = procs.start(formation_cmd("launch", scn, "--out", out, "--no-figures", "--foxglove", "0"))
@@ -40,7 +42,8 @@ def test_launch_serves_scene_and_poses_over_foxglove_websocket(procs, tmp_path):
         assert c.subprotocol in ("foxglove.sdk.v1", "foxglove.websocket.v1"), c.subprotocol
         channels = {}
         deadline = time.monotonic() + 30
-        want_topics = {"/scene", "/tf", "/status", "/plant/state",
+        want_topics = {"/scene", "/tf", "/status", "/plant/state", "/faults",
+                       *(f"/can/robot{r}" for r in IDS),
                        *(f"/robot{r}/{name}" for r in IDS
                          for name in ("pose", "control", "estimate", "reference", "loop"))}
         while not want_topics <= set(channels):
@@ -58,7 +61,8 @@ def test_launch_serves_scene_and_poses_over_foxglove_websocket(procs, tmp_path):
         c.send_json({"op": "subscribe", "subscriptions": [
             {"id": i, "channelId": channels[t]["id"]} for i, t in subs.items()]})
         got: dict[str, dict] = {}
-        want = {"/scene", "/plant/state", *(f"/robot{r}/{name}" for r in IDS
+        want = {"/scene", "/plant/state", "/faults", *(f"/can/robot{r}" for r in IDS),
+                *(f"/robot{r}/{name}" for r in IDS
                                             for name in ("pose", "control", "estimate", "reference"))}
         deadline = time.monotonic() + 60      # the plant's truth comes after readiness
         while not want <= set(got):
@@ -74,6 +78,8 @@ def test_launch_serves_scene_and_poses_over_foxglove_websocket(procs, tmp_path):
                         continue
                     if topic != "/robot1/control" and msg["formation_error"] is None:
                         continue
+                if topic == "/faults" and "applied" not in msg["what"]:
+                    continue                    # liveliness lost/back of the same fault
                 got.setdefault(topic, msg)
         for r in IDS:
             x, y, th = records.pose_of(got[f"/robot{r}/pose"])
@@ -82,6 +88,10 @@ def test_launch_serves_scene_and_poses_over_foxglove_websocket(procs, tmp_path):
             for name in ("estimate", "reference"):
                 assert all(abs(v) < 1e3 for v in records.pose_of(got[f"/robot{r}/{name}"]))
         assert sorted(got["/plant/state"]["ids"]) == sorted(IDS)
+        assert got["/faults"]["process"] == "robot3" and "stop" in got["/faults"]["what"], got["/faults"]
+        for r in IDS:                           # a frame of the robot's own channel
+            f = got[f"/can/robot{r}"]
+            assert f["name"] == "" or f["node"] in (r, 2 * r, 2 * r + 1), f
         for r in IDS:
             print(f"robot{r}: control", got[f"/robot{r}/control"])
         ents = {e["id"] for e in got["/scene"]["entities"]}
