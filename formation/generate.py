@@ -73,3 +73,15 @@ def to_toml(scn: Scenario) -> str:
         for it in items:
             lines += [f"[[{name}]]", *table(dict(it)), ""]
     return "\n".join(lines)
+
+
+def cut(path, duration: float, out_dir) -> "Path":
+    """The scenario file ``path`` ending at ``duration`` s, written as ``out_dir/<its name>``
+    (the tests' shorter runs of a scene)."""
+    import dataclasses
+    from pathlib import Path
+
+    from .scenario import load
+    p = Path(out_dir) / Path(path).name
+    p.write_text(to_toml(dataclasses.replace(load(path), duration=float(duration))))
+    return p

@@ -173,7 +173,6 @@ class LaunchView:
         from protocol import can_codec as cc
         self._torque_cmd = 0x0E            # Set_Input_Torque (arbitration id = node << 5 | cmd)
         self._node_role = cc.node_role
-        self._decode = cc.decode
         self._sign = cc.WHEEL_SIGN
         self._tau_raw: dict[int, list[float]] = {}
         self._stop = threading.Event()
@@ -295,16 +294,10 @@ class LaunchView:
             m = _ROBOT_CHANNEL.search(str(msg.channel or ""))
             if m is None:
                 return
-            try:
-                name, node, sig = self._decode(msg, verify_crc=False)
-            except Exception:                   # not one of the DBC's frames
-                name, node, sig = "", None, {}
             # the frame's wall stamp onto the scenario clock through the last truth sample
             t = at[0] + (float(msg.timestamp) - at[1]) * self.speed
-            arb = msg.arbitration_id
             self.server.log(f"/can/robot{m.group(1)}", records.log_time(max(0.0, t)),
-                            records.can_frame_msg(t, arb, bool(msg.is_extended_id),
-                                                  bytes(msg.data).hex().upper(), name, node, sig))
+                            records.can_frame_of(t, msg))
         except Exception as e:
             self._fail("can", e)
 

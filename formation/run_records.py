@@ -255,7 +255,6 @@ def can_msgs(out: Path, scn) -> list[tuple[int, str, bytes]]:
     DBC's frames (the CRC of an E2E frame is not checked here: a bad one is shown as sent)."""
     import can
 
-    from protocol import can_codec as cc
     clock = _can_clock(out)
     if clock is None:
         return []
@@ -271,17 +270,11 @@ def can_msgs(out: Path, scn) -> list[tuple[int, str, bytes]]:
                 m = _CAN_LINE.match(line)
                 if m is None:
                     continue
-                ts, arb_hex, data_hex = float(m.group(1)), m.group(3), m.group(4)
-                arb, data = int(arb_hex, 16), bytes.fromhex(data_hex)
-                ext = len(arb_hex) > 3
-                try:
-                    name, node, sig = cc.decode(can.Message(arbitration_id=arb, data=data,
-                                                            is_extended_id=ext), verify_crc=False)
-                except Exception:           # not one of the DBC's frames, or malformed
-                    name, node, sig = "", None, {}
+                ts, arb_hex = float(m.group(1)), m.group(3)
+                frame = can.Message(arbitration_id=int(arb_hex, 16),
+                                    data=bytes.fromhex(m.group(4)), is_extended_id=len(arb_hex) > 3)
                 t = (ts - wall0) * speed - t0
-                msgs.append((records.log_time(max(t, 0.0)), topic, records.can_frame_msg(
-                    t, arb, ext, data_hex, name, node, sig)))
+                msgs.append((records.log_time(max(t, 0.0)), topic, records.can_frame_of(t, frame)))
     return msgs
 
 

@@ -196,6 +196,19 @@ def can_frame_msg(t: float, arb: int, extended: bool, data_hex: str, name: str, 
                      "node": node, "signals": signals})
 
 
+def can_frame_of(t: float, msg) -> bytes:
+    """formation.CanFrame of a python-can Message at scenario time ``t``, DBC-decoded where
+    it is one of the DBC's frames (an E2E frame's CRC is not checked: a bad one is shown as
+    it was sent; any other frame has an empty name)."""
+    from protocol import can_codec as cc
+    try:
+        name, node, sig = cc.decode(msg, verify_crc=False)
+    except Exception:                   # not one of the DBC's frames, or malformed
+        name, node, sig = "", None, {}
+    return can_frame_msg(t, msg.arbitration_id, bool(msg.is_extended_id),
+                         bytes(msg.data).hex().upper(), name, node, sig)
+
+
 def json_msg(obj) -> bytes:
     return _nulls(json.dumps(obj, separators=(",", ":"))).encode()
 

@@ -389,18 +389,9 @@ def lan():
         assert not left, f"namespaces left behind: {left}"
 
 
-def _cut(d: Path) -> Path:
-    import dataclasses
-
-    from formation.generate import to_toml
-    from formation.scenario import load
-    p = d / PAPER.name
-    p.write_text(to_toml(dataclasses.replace(load(PAPER), duration=CUT_AT)))
-    return p
-
-
 def test_paper_static_across_namespaces_matches_loopback(lan, tmp_path, monkeypatch):
-    monkeypatch.setattr(sys.modules[__name__], "SCENARIO", _cut(tmp_path))
+    from formation.generate import cut
+    monkeypatch.setattr(sys.modules[__name__], "SCENARIO", cut(PAPER, CUT_AT, tmp_path))
     loop = _summary(run_loopback(tmp_path / "loopback"))
     want = os.environ.get("FORMATION_MULTIHOST_ZENOH", "mtls")      # mtls | tcp
     secure = want == "mtls" and shutil.which("openssl") is not None

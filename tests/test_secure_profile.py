@@ -274,24 +274,14 @@ def _summary(out: Path) -> dict:
             "forged_seen": _forged_seen(out)}
 
 
-def _cut(path: Path, d: Path) -> Path:
-    """The scenario's first CUT_AT s: the forgers' whole window and the followers' slots
-    along the leader's first leg (the rest of the way to the goal adds nothing here)."""
-    import dataclasses
-
-    from formation.generate import to_toml
-    from formation.scenario import load
-    scn = load(path)
-    p = d / path.name
-    p.write_text(to_toml(dataclasses.replace(scn, duration=CUT_AT)))
-    return p
-
-
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """The plain run (control) and the secure run, one after the other, each with forgers."""
     base = tmp_path_factory.mktemp("secure")
-    scenario = _cut(SCENARIO, base)
+    # the first CUT_AT s: the forgers' whole window and the followers' slots along the
+    # leader's first leg (the rest of the way to the goal adds nothing here)
+    from formation.generate import cut
+    scenario = cut(SCENARIO, CUT_AT, base)
     res: dict = {}
     for name in ("plain", "secure"):
         out = base / name

@@ -6,6 +6,7 @@ Real processes at real time on short paper-static variants.  Synchronisation on 
 only: the launcher's progress lines (truth time), its exit, the pids in processes.json.
 Every process is ended by pid (procs fixture).  Numbers are printed with -s.
 """
+import collections
 import json
 import os
 import signal
@@ -13,6 +14,9 @@ import subprocess
 import time
 
 import pytest
+
+from formation.run_records import can_msgs
+from formation.scenario import load
 
 from fault_helpers import scenario
 from mcap_helpers import channels, expected_schemas, summary
@@ -83,14 +87,9 @@ def test_launch_streams_every_process_and_merges_run_mcap(procs, tmp_path):
     assert {st["process"] for st in s["/status"]["msgs"]} == {"plant", "robot1", "robot2", "robot3"}
     # /can/robot<N> (written by `formation report` or a launch with figures): every logged
     # frame, DBC-decoded, on the scenario clock (the logs' wall stamps via wall_epoch)
-    import collections
-    import json as _json
-
-    from formation.run_records import can_msgs
-    from formation.scenario import load as _load
-    cm = can_msgs(out, _load(scn))
+    cm = can_msgs(out, load(scn))
     for rid in (1, 2, 3):
-        mine = [_json.loads(d) for _, topic, d in cm if topic == f"/can/robot{rid}"]
+        mine = [json.loads(d) for _, topic, d in cm if topic == f"/can/robot{rid}"]
         assert len(mine) == len((out / f"can-robot{rid}.log").read_text().splitlines())
         kinds = collections.Counter((q["name"], q["node"]) for q in mine)
         for node in (2 * rid, 2 * rid + 1):
@@ -100,7 +99,6 @@ def test_launch_streams_every_process_and_merges_run_mcap(procs, tmp_path):
         assert -2.0 < min(torque_t) and max(torque_t) < m["sim_time"] + 1.0, (min(torque_t), max(torque_t))
     # the merge reads the streams: the same trajectory as the .npz copies give
     from formation.launch import merge
-    from formation.scenario import load
     import numpy as np
     cols = merge(load(scn), out)
     only = tmp_path / "npz"

@@ -7,7 +7,6 @@ asserts zero overruns (only meaningful on an otherwise idle machine).
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import signal
@@ -41,14 +40,8 @@ CUT_AT = {"scenarios/paper-dynamic-fast.toml": 50.0, "scenarios/chain-5.toml": 5
 
 
 def _cut(scenario: str, tmp: Path) -> Path:
-    from formation.generate import to_toml
-    if scenario not in CUT_AT:
-        return ROOT / scenario
-    scn = load(ROOT / scenario)
-    scn = dataclasses.replace(scn, duration=CUT_AT[scenario])
-    p = tmp / Path(scenario).name
-    p.write_text(to_toml(scn))
-    return p
+    from formation.generate import cut
+    return cut(ROOT / scenario, CUT_AT[scenario], tmp) if scenario in CUT_AT else ROOT / scenario
 
 
 QUANTUM = 1e-3       # m, the Pose frame's position resolution (protocol/formation.dbc)
