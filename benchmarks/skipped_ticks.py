@@ -29,8 +29,11 @@ CASES = (("every tick", 0.0, 1), ("skip p=0.1", 0.1, 1), ("skip p=0.3", 0.3, 1),
 
 def _controller_only(agent) -> None:
     """This benchmark measures the controller under skipped ticks, so the overload
-    monitor (which would stop an agent that misses this many) is switched off."""
+    monitor (which would stop an agent that misses this many) and the hold guard (which
+    bounds the swing of an unscaled controller near the speed limit,
+    formation.core.hold_guard) are switched off."""
     agent.overload.min_late = 1 << 30
+    agent.smc.guard = None
 
 
 def _unscaled(agent) -> None:

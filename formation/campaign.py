@@ -6,7 +6,9 @@ a failure can be repeated alone with ``--only i``) and runs it:
 * in the lock-step simulator (default), the faults it can model: ``freeze`` (a robot
   gets no ticks for 0.1-10 s, then resumes with the clock jump; its axes' watchdog
   expires and brakes meanwhile), ``skips`` (an overloaded robot misses ticks at random
-  or runs only every m-th tick over a window), ``outage`` (a follower hears no leader
+  or runs only every m-th tick over a window), ``bursts`` (starved robots miss bursts of
+  1 to BURST_MAX - 1 ticks, each robot at its own rate, so the axes hold a command for up
+  to their watchdog timeout and beyond), ``outage`` (a follower hears no leader
   pose for 0.1-10 s) and ``link`` (latency, jitter, bursty loss, duplicates on every
   leader link);
 * through ``formation launch`` (``--launch``), the process-level faults: ``stop``
@@ -37,14 +39,16 @@ import numpy as np
 
 from .scenario import load
 
-SIM_CLASSES = ("freeze", "skips", "outage", "link")
+SIM_CLASSES = ("freeze", "skips", "bursts", "outage", "link")
 LAUNCH_CLASSES = ("stop", "kill", "restart", "plant_stop", "can", "outage", "hog")
 RECOVER_WITHIN = 10.0     # s after a fault's end to be back in slot
 SLOT_TOL = 0.1            # m
+BURST_RATE = (0.002, 0.05)  # per tick: a starved robot's burst of missed ticks starts
+BURST_MAX = 16            # ticks: bursts of 1..15; the default watchdog expires after 10
 
 
 # --- plans -----------------------------------------------------------------------------------
-def _log_uniform(rng, lo: float, hi: float) -> float:
+def log_uniform(rng, lo: float, hi: float) -> float:
     return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
 
 
@@ -57,7 +61,7 @@ def draw(scn, seed: int, i: int, classes) -> dict:
     followers = [r.id for r in scn.robots if r.role == "follower"] or ids
     horizon = max(3.0, 0.5 * scn.duration)
     at = round(float(rng.uniform(1.0, horizon)), 2)
-    d = round(_log_uniform(rng, 0.1, 10.0), 2)
+    d = round(log_uniform(rng, 0.1, 10.0), 2)
     plan: dict = {"run": i, "class": cls, "at": at, "duration": d}
     if cls in ("freeze", "stop", "kill", "restart"):
         plan["target"] = int(rng.choice(ids))
@@ -68,7 +72,7 @@ def draw(scn, seed: int, i: int, classes) -> dict:
         if cls == "kill":
             plan["duration"] = 0.0
     elif cls == "plant_stop":
-        plan.update(target="plant", duration=round(_log_uniform(rng, 0.05, 3.0), 2))
+        plan.update(target="plant", duration=round(log_uniform(rng, 0.05, 3.0), 2))
     elif cls == "skips":
         plan["target"] = [int(x) for x in rng.choice(ids, size=int(rng.integers(1, len(ids) + 1)),
                                                      replace=False)]
@@ -76,6 +80,11 @@ def draw(scn, seed: int, i: int, classes) -> dict:
             plan["p"] = round(float(rng.uniform(0.1, 0.7)), 2)
         else:
             plan["every"] = int(rng.integers(2, 9))
+        plan["duration"] = round(float(rng.uniform(2.0, 30.0)), 2)
+    elif cls == "bursts":
+        plan["target"] = [int(x) for x in rng.choice(ids, size=int(rng.integers(1, len(ids) + 1)),
+                                                     replace=False)]
+        plan["rates"] = [round(log_uniform(rng, *BURST_RATE), 4) for _ in plan["target"]]
         plan["duration"] = round(float(rng.uniform(2.0, 30.0)), 2)
     elif cls == "outage":
         plan["target"] = int(rng.choice(followers + [0]))       # 0 = every follower
@@ -92,7 +101,7 @@ def draw(scn, seed: int, i: int, classes) -> dict:
                     probability=round(float(rng.uniform(0.1, 1.0)), 2),
                     delay=round(float(rng.uniform(0.0, 0.05)), 3),
                     direction=str(rng.choice(["rx", "tx", "both"])),
-                    duration=round(_log_uniform(rng, 0.1, 5.0), 2))
+                    duration=round(log_uniform(rng, 0.1, 5.0), 2))
     elif cls == "hog":
         plan.update(at=0.0, duration=scn.duration, hogs=int(rng.integers(1, 4)))
     plan["end"] = round(plan["at"] + plan["duration"], 3)
@@ -126,7 +135,30 @@ def skip_fn(scn, plan: dict):
             return lambda k, rid: rid in targets and k0 <= k < k1 and bool(k % m)
         p = plan["p"]
         return lambda k, rid: rid in targets and k0 <= k < k1 and rng.random() < p
+    if plan["class"] == "bursts":
+        return bursts(dict(zip(plan["target"], plan["rates"])), k0, k1,
+                      np.random.default_rng([plan["run"], 17]))
     return None
+
+
+def bursts(rates: dict, k0: int, k1: int, rng, longest: int = BURST_MAX):
+    """skip(k, robot_id): robot ``rid`` starts a burst of 1..longest-1 missed ticks with
+    probability ``rates[rid]`` at each tick in [k0, k1)."""
+    left: dict[int, int] = {}
+
+    def skip(k: int, rid: int) -> bool:
+        n = left.get(rid, 0)
+        if n > 0:
+            left[rid] = n - 1
+            return True
+        p = rates.get(rid)
+        if p is None or not k0 <= k < k1:
+            return False
+        if rng.random() < p:
+            left[rid] = int(rng.integers(1, longest)) - 1
+            return True
+        return False
+    return skip
 
 
 # --- judging ---------------------------------------------------------------------------------

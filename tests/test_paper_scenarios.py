@@ -19,9 +19,15 @@ def variant(name, **sections):
     return load(ROOT / "scenarios" / f"{name}.toml").override(**sections)
 
 
-def run(scn):
-    result = sim.run(scn)
+def run(scn, configure=None):
+    result = sim.run(scn, configure=configure)
     return result, compute_metrics(scn, result.cols, result.wall_time)
+
+
+def _paper_controller(agent):
+    """The paper's sliding-mode controller alone: without the hold guard
+    (formation.core.hold_guard), which bounds the bang-bang of sgn near the speed limit."""
+    agent.smc.guard = None
 
 
 @pytest.mark.parametrize("name", ["paper-static", "paper-dynamic-slow", "paper-dynamic-fast",
@@ -68,7 +74,8 @@ def test_robust_to_plant_mismatch_and_disturbance():
 
 def test_sgn_chatters_where_sat_does_not():
     def chatter(switching):
-        result, _ = run(variant("paper-static", control={"switching": switching}))
+        result, _ = run(variant("paper-static", control={"switching": switching}),
+                        configure=_paper_controller)
         g = grid_from_rows(result.cols)
         leader = g.col(1)
         return max(chattering_index(g["tau_right"][:, leader], g.t),

@@ -2,7 +2,8 @@
 
 leader:   LeaderPlanner (APF + vortex)  -> reference
 follower: FollowerPlanner (l-psi slot + safety filter) -> reference
-both:     Kanayama (eq. 17-20) -> v_c;  SlidingModeController (eq. 38-44, 55) -> wheel torques
+both:     Kanayama (eq. 17-20) -> v_c;  SlidingModeController (eq. 38-44, 55) -> wheel torques,
+          each safe to hold until the axes' watchdog expires (formation.core.hold_guard)
 
 The simulator and the robot process call the same ``Agent.step``; only what feeds it
 (true state in lock-step, or CAN feedback and Zenoh samples) differs.
@@ -25,8 +26,9 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from .envelope import Envelope, role_limits
+from .envelope import MARGIN as ENVELOPE_MARGIN, Envelope, role_limits
 from .guide import NavigationField
+from .hold_guard import HoldGuard
 from .kanayama import kanayama, tracking_error
 from .overload import OverloadMonitor
 from .params import RobotParams
@@ -93,7 +95,8 @@ def leader_guide(scn, spec, lateral: float):
 class Agent:
     def __init__(self, spec, params: RobotParams, control: dict, planner_cfg: dict,
                  follower_cfg: dict, leader_clearance: float = 0.0,
-                 leader_reach: float = 0.0, limits: tuple[float, float] | None = None):
+                 leader_reach: float = 0.0, limits: tuple[float, float] | None = None,
+                 hold: float | None = None):
         self.id = spec.id
         self.role = spec.role
         self.params = params
@@ -112,16 +115,20 @@ class Agent:
                                            follower_cfg, params.body_radius,
                                            params.castor_offset, reach=leader_reach)
         self.gains = (control["k1"], control["k2"], control["k3"])     # Kanayama, eq. (20)
-        self.smc = SlidingModeController(params, control["beta"], control["k_v"],
-                                         control["k_w"], control["epsilon"],
-                                         control["switching"], control["anti_windup"],
-                                         nominal_dt=1.0 / control["rate_hz"])
         self.T = 1.0 / control["rate_hz"]
-        self.last_t: float | None = None
         if limits is None:
             sec = planner_cfg if spec.role == "leader" else follower_cfg
             limits = (sec["max_speed"], sec["max_turn_rate"])
         self.envelope = Envelope(*limits)
+        guard = None
+        if hold is not None:        # the axes hold a command up to their watchdog timeout
+            guard = HoldGuard(params, limits[0] * (1.0 + ENVELOPE_MARGIN),
+                              limits[1] * (1.0 + ENVELOPE_MARGIN), hold + self.T)
+        self.smc = SlidingModeController(params, control["beta"], control["k_v"],
+                                         control["k_w"], control["epsilon"],
+                                         control["switching"], control["anti_windup"],
+                                         nominal_dt=self.T, guard=guard)
+        self.last_t: float | None = None
         self.safe_stop = SafeStop(params, control["rate_hz"])
         self.overload = OverloadMonitor(self.T, cap=RESUME_TICKS)
         self.halted: str | None = None     # why the agent brakes to rest for good
@@ -144,7 +151,8 @@ class Agent:
         reach = max((math.hypot(dx, dy) for dx, dy in offsets), default=0.0)
         agent = cls(spec, RobotParams.nominal(scn), scn.control, scn.planner, scn.follower,
                     leader_clearance=lateral if spec.role == "leader" else 0.0,
-                    leader_reach=reach, limits=role_limits(scn, spec.role))
+                    leader_reach=reach, limits=role_limits(scn, spec.role),
+                    hold=scn.plant["watchdog_timeout"])
         agent.follower_slots = {r.id: (r.separation, r.bearing) for r in scn.robots
                                 if r.role == "follower" and r.leader == spec.id}
         if spec.role == "leader":

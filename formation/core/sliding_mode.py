@@ -5,7 +5,8 @@
     tau = E^-1 [v_c' + beta e_c + k sat(S, eps)]   (55)   (sgn(S) instead of sat: eq. 44)
 
 E^-1 is the nominal one (eq. 48).  Anti-windup by conditional integration: on a tick
-where a wheel torque saturates, the integral of e_c is frozen.
+where a wheel torque saturates, or the hold guard (formation.core.hold_guard) bounds the
+accelerations, the integral of e_c is frozen.
 
 Skipped ticks.  Each torque is held until the next tick, so inside the boundary layer one
 tick corrects e_c by about dt (beta + k / eps): 1.05 of it at 100 Hz with the default
@@ -46,7 +47,8 @@ def sgn(s: float, eps: float = 0.0) -> float:
 class SlidingModeController:
     def __init__(self, params: RobotParams, beta: float, k_v: float, k_w: float,
                  epsilon: float, switching: str = "sat", anti_windup: bool = True,
-                 nominal_dt: float | None = None):
+                 nominal_dt: float | None = None, guard=None):
+        self.guard = guard                          # formation.core.hold_guard, or None
         self.Einv = input_matrix_inverse(params).tolist()
         (self._m11, self._m12), (self._m21, self._m22) = self.Einv
         self.tau_max = params.max_wheel_torque
@@ -88,12 +90,18 @@ class SlidingModeController:
         else:
             a1 = dv_c + b * e1 + self.k_v * switch(s1, eps)
             a2 = dw_c + b * e2 + self.k_w * switch(s2, eps)
+        guard = self.guard
+        held = False
+        if guard is not None:
+            a1, a2, held = guard.clip(a1, a2, v, w)
         tau_r = self._m11 * a1 + self._m12 * a2     # (55)
         tau_l = self._m21 * a1 + self._m22 * a2
         lim = self.tau_max
-        saturated = abs(tau_r) > lim or abs(tau_l) > lim
+        saturated = held or abs(tau_r) > lim or abs(tau_l) > lim
         if not (saturated and self.anti_windup):
             self.int_v, self.int_w = iv, iw
         tau_r = min(lim, max(-lim, tau_r))
         tau_l = min(lim, max(-lim, tau_l))
+        if guard is not None:
+            tau_r, tau_l = guard.fit(tau_r, tau_l, v, w)
         return tau_r, tau_l, s1, s2
