@@ -36,6 +36,12 @@ CMD_FIELDS = ("tau_right", "tau_left", "x_ref", "y_ref", "theta_ref", "s1", "s2"
 STATE_FIELDS = ("x", "y", "theta", "v", "w")          # the plant's state columns
 
 
+def near_range(scn) -> float:
+    """How far (per axis) a robot a follower's safety filter may need to look at can be:
+    two bodies, the margin and the filter's sensing range, plus 0.5 m to spare."""
+    return 2 * scn.robot["body_radius"] + scn.follower["safety_margin"] + SENSE_RANGE + 0.5
+
+
 def _neighbours(xy: np.ndarray, pts: list, reach: float) -> list[list]:
     """For each robot, the positions of the others within ``reach`` (per axis), in robot
     order."""
@@ -84,8 +90,7 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
     cmd_rec = np.zeros((n_ticks, n, len(CMD_FIELDS)))
     slot_rec = np.full((n_ticks, n, 2), np.nan)   # followers' commanded (contracted) slots
     state_rec = np.zeros((n_ticks, n, len(STATE_FIELDS)))
-    # neighbours a follower's safety filter may need to look at (Chebyshev pre-filter)
-    near_range = 2 * scn.robot["body_radius"] + scn.follower["safety_margin"] + SENSE_RANGE + 0.5
+    reach = near_range(scn)
     # every follower hears its leader's pose through an impaired link (ideal by default)
     links, beliefs = {}, {}
     for r in scn.robots:
@@ -115,7 +120,7 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
         s = plant.state
         rows = s.tolist()
         states = list(map(State._make, rows))
-        neighbours = _neighbours(s[:, :2], [r[:2] for r in rows], near_range)
+        neighbours = _neighbours(s[:, :2], [r[:2] for r in rows], reach)
         out = [None] * n
         all_done = True
         for i, agent, li, link, belief, rid in steps:

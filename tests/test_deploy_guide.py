@@ -79,7 +79,7 @@ def _formation_lines(body: str) -> list[list[str]]:
     return cmds
 
 
-@pytest.mark.parametrize("block", CODE, ids=_id)
+@pytest.mark.parametrize("block", [b for b in CODE if _formation_lines(b[3])], ids=_id)
 def test_formation_command_lines_parse(block):
     from formation import cli
     cli._register_commands()

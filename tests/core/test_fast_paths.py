@@ -32,14 +32,25 @@ def test_safety_filter_same_for_arrays_and_lists():
         assert a == b and f.filtered == fa
 
 
-def test_neighbour_prefilter_matches_brute_force():
+def test_neighbour_prefilter_changes_no_safety_filter_output():
+    """The simulator hands each robot only the others within ``reach`` per axis (its
+    near_range): a follower's filtered velocity from that list is the one from every
+    other robot, bit for bit (a robot left out must be one the filter ignores)."""
+    from formation.sim import near_range
+    from formation.scenario import load
+    from pathlib import Path
+    scn = load(Path(__file__).resolve().parents[2] / "scenarios" / "paper-static.toml")
+    reach = near_range(scn)
     rng = np.random.default_rng(5)
+    cfg = {k: d for k, (_, d) in SECTIONS["follower"].items()}
     for n in (3, 9, 40):
-        xy = np.cumsum(rng.uniform(-0.8, 0.8, (n, 2)), axis=0)
-        pts = xy.tolist()
-        reach = 2.0
-        want = [[pts[j] for j in range(n) if j != i and abs(pts[j][0] - pts[i][0]) < reach
-                 and abs(pts[j][1] - pts[i][1]) < reach] for i in range(n)]
-        if n <= 8:                                   # few robots: all the others
-            want = [pts[:i] + pts[i + 1:] for i in range(n)]
-        assert _neighbours(xy, pts, reach) == want
+        for _ in range(5):
+            xy = np.cumsum(rng.uniform(-0.8, 0.8, (n, 2)), axis=0)
+            pts = xy.tolist()
+            near = _neighbours(xy, pts, reach)
+            for i in range(n):
+                f = FollowerPlanner((*pts[i], 0.3), 1.0, 2.3, cfg, 0.2)
+                motion = (*rng.uniform(-1.5, 1.5, 4), 0.0)
+                a = f.desired_velocity(motion, [], near[i])
+                b = f.desired_velocity(motion, [], pts[:i] + pts[i + 1:])
+                assert a == b, (n, i)

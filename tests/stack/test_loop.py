@@ -48,10 +48,19 @@ def test_scaled_clock_shares_epoch_and_speed():
 
 
 def test_real_loop_keeps_absolute_deadlines():
+    """On the real clock: every tick runs at its own deadline t0 + k T (no drift from
+    adding periods to late wakes), never before it, and every deadline not run is one
+    the loop counted as skipped.  How late a wake is depends on the machine, so it is
+    the benchmarks' (benchmarks.loop_timing), not asserted here."""
     clock = RealClock()
-    loop = FixedRateLoop(clock, 0.01, t0=clock.now() + 0.01)
-    n = []
-    loop.run(lambda k, t: n.append(k), lambda: len(n) >= 30)
-    s = loop.stats.summary()
-    assert s["ticks"] == 30
-    assert s["latency_ms"]["p50"] < 2.0
+    t0 = clock.now() + 0.01
+    loop = FixedRateLoop(clock, 0.01, t0=t0)
+    seen = []
+    loop.run(lambda k, t: seen.append((k, t, clock.now())), lambda: len(seen) >= 30)
+    assert loop.stats.summary()["ticks"] == 30
+    for k, t, woke in seen:
+        assert t == loop.deadline(k) == t0 + k * 0.01
+        assert woke >= t
+    ks = [k for k, _, _ in seen]
+    assert ks[0] == 0 and all(b > a for a, b in zip(ks, ks[1:]))
+    assert sum(b - a - 1 for a, b in zip(ks, ks[1:])) == loop.stats.skipped
