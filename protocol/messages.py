@@ -246,8 +246,8 @@ class Pose(_Message):
         """Decode and validate; raises only ProtocolError.  Every robot decodes its
         leader's pose 100 times a second (issue 14): a pose that is plainly valid (the
         exact keys, floats in range, a known mode) is checked in one pass and built
-        without the constructor's re-validation (5-6 us instead of 15-21, timeit); anything else
-        goes the general way, which names what is wrong (the same kinds as before)."""
+        without the constructor's re-validation; anything else goes the general way,
+        which names what is wrong."""
         try:
             b = data if type(data) is bytes else (
                 data.to_bytes() if type(data) is _ZBytes else payload_bytes(data))

@@ -151,7 +151,7 @@ def _stamp(ns: int) -> str:
     return '{"sec":%d,"nsec":%d}' % divmod(ns, NS)
 
 
-# %-templates, not json.dumps: 6 us instead of 30 per message on this machine
+# %-templates, not json.dumps: every process writes these at its loop's rate
 _POSE_FMT = ('{"timestamp":%s,"frame_id":"world","pose":{"position":{"x":%.9g,"y":%.9g,"z":0},'
              '"orientation":{"x":0,"y":0,"z":%.9g,"w":%.9g}}}')
 _TF_FMT = ('{"timestamp":%s,"parent_frame_id":"world","child_frame_id":"robot%d",'

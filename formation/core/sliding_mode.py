@@ -11,12 +11,11 @@ accelerations, the integral of e_c is frozen.
 Skipped ticks.  Each torque is held until the next tick, so inside the boundary layer one
 tick corrects e_c by about dt (beta + k / eps): 1.05 of it at 100 Hz with the default
 gains, stable only while below 2.  A robot that misses ticks (an overrun skips deadlines)
-holds each torque for 2T, 3T...: at every 2nd tick the followers of paper-static swung to
-0.87 m/s (max_speed 0.5) and their formation error rms went from 0.016 to 0.08 m, at
-every 4th to 0.155 m.  So for dt > 1.25 ``nominal_dt`` the feedback part
-(beta e_c + k sat) is scaled by nominal_dt / dt, the same correction per tick as at the
-nominal rate: 0.018 m at every 2nd tick, 0.023 m at every 4th
-(``python -m benchmarks.skipped_ticks``).  At the nominal rate nothing changes.
+holds each torque for 2T, 3T..., which overshoots and swings.  So for dt > 1.25
+``nominal_dt`` the feedback part (beta e_c + k sat) is scaled by nominal_dt / dt, the same
+correction per tick as at the nominal rate (README, "Choices where the paper is silent",
+and ``python -m benchmarks.skipped_ticks`` for the figures).  At the nominal rate nothing
+changes.
 
 The hold that matters is the *next* one, which is unknown; the scaling uses the longest
 recent gap (``slow``: the gap of this tick, or the previous ``slow`` decaying toward the
