@@ -308,7 +308,7 @@ class PlantProcess:
         c = counter_at(tick)
         for i, rid in enumerate(self.ids):
             # one burst per robot (one datagram on the fallback bus), the fix last: it
-            # ends the burst for the robot (agents.robot.Robot.drain_can)
+            # ends the burst for the robot (agents.feedback.Feedback.drain)
             burst = [cc.encoder_estimates(ax.node_id, ax.pos, ax.vel) for ax in self.robot_axes[i]]
             try:
                 burst.append(cc.pose(rid, float(pose[i, 0]), float(pose[i, 1]),

@@ -113,6 +113,11 @@ class Neighbourhood:
         self.cells = (self.cells | added) - removed
         return added, removed
 
+    def retry(self, cell: tuple[int, int]) -> None:
+        """``cell`` could not be subscribed: not held, and the next update adds it again."""
+        self.cells = self.cells - {cell}
+        self._bounds = None
+
     def covers(self, x: float, y: float) -> bool:
         """A robot at (x, y) publishes on a cell this robot subscribes to."""
         return self.cell_of(x, y) in self.cells

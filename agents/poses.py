@@ -1,0 +1,234 @@
+"""The robot's poses on Zenoh: who it hears (issue 14) and what it says.
+
+Heard at the full rate on ``robot/<id>/pose``: its leader, a leader's direct followers
+(it waits for them) and its own key (its publisher is remote-only, so anything arriving
+there is someone else's: a forgery, counted and logged).  Everybody else on the near keys
+of the cells around it (formation.core.neighbourhood), every NEAR_EVERY-th tick.  Every
+stream goes through the neighbour table's PoseGate; the leader's poses also go to the
+leader input (agents.leader_input).
+
+Subscriptions follow the robot: on the tick its square crosses a cell border, the new
+cells are declared before the old ones are undeclared, so there is no instant without
+the cells it needs.
+"""
+from __future__ import annotations
+
+import math
+import os
+from functools import partial
+
+from agents.estimator import NeighbourTable, neighbour_positions
+from formation.core.agent import State
+from formation.core.neighbourhood import NEAR_EVERY, Neighbourhood
+from formation.core.planner import HEARD_WITHIN
+from protocol import keys
+from protocol.errors import ProtocolError
+from protocol.messages import Pose
+from protocol.rejects import decode_or_reject
+
+# a neighbour heard only on the near keys whose pose is this old and whose predicted place
+# is outside the cells we subscribe to has left (or we have): not kept as a phantom
+NEAR_STALE = 3.0 * NEAR_EVERY            # ticks
+# FORMATION_POSES=all: every robot's pose at the full rate, as before issue 14 (benchmarks'
+# before/after figure only)
+POSES_ALL = "all"
+HALTED_MODES = ("overload", "halted", "fault", "stopping")   # a leader does not wait for these
+
+try:
+    from zenoh import Locality as _Locality
+    _REMOTE = _Locality.REMOTE
+except ImportError:                       # pragma: no cover
+    _REMOTE = None
+
+
+def pose_on_key(key, payload) -> Pose:
+    """The Pose a sample on a robot's key carries; ProtocolError if it does not decode or
+    names another robot than its key (``id_mismatch``)."""
+    rid = keys.robot_id_from_key(key)
+    p = Pose.decode(payload)
+    if rid != p.robot_id:
+        raise ProtocolError(f"pose of robot {p.robot_id} on key {key}", "id_mismatch")
+    return p
+
+
+def declare_remote_publisher(session, key: str):
+    """A publisher whose samples go to other sessions only (a robot's own subscriber of
+    its own key hears what others put there)."""
+    try:
+        import zenoh
+        return session.declare_publisher(key, allowed_destination=zenoh.Locality.REMOTE)
+    except (ImportError, AttributeError, TypeError):
+        return session.declare_publisher(key)
+
+
+class PoseExchange:
+    """The robot's pose subscriptions, its neighbour table and its pose publication.
+    Call :meth:`subscribe` once every other part the callbacks reach exists: a sample may
+    arrive at once, on Zenoh's thread."""
+
+    def __init__(self, scn, robot_id: int, session, team: str, clock, counters: dict,
+                 rejects, leader_input, follower_ids=()):
+        self.rid = robot_id
+        self.session = session
+        self.team = team
+        self.clock = clock
+        self.counters = counters
+        self.rejects = rejects
+        self.leader = leader_input
+        self.T = 1.0 / scn.control["rate_hz"]
+        self.follower_ids = tuple(follower_ids)
+        self.poses = NeighbourTable(scn)      # newest plausible pose per robot (issue 13)
+        self.full_ids = {robot_id, *self.follower_ids}
+        if leader_input.leader_id is not None:
+            self.full_ids.add(leader_input.leader_id)
+        self.all_poses = os.environ.get("FORMATION_POSES", "") == POSES_ALL
+        self.hood = None if self.all_poses else Neighbourhood.for_scenario(scn)
+        self.near_subs: dict = {}
+        self.near_cell = None
+        self.near_key = None
+        self.near_count = robot_id % NEAR_EVERY       # robots' near puts on different ticks
+        self.near_stale = NEAR_STALE * self.T
+        self.seq = 0
+        self.recording = False        # the loop runs: keep the figures' samples
+        self.leader_rx_ages: list[float] = []    # leader publish -> our receive, wall s
+        self.leader_rx: list[tuple[int, float]] = []     # (seq, clock) our leader's poses arrived
+        self.pose_puts: list[tuple[int, float]] = []     # (seq, clock) of our pose puts
+        counters.setdefault("zenoh_errors", 0)
+        counters.setdefault("rx_pose", 0)             # samples that reached our callbacks
+        counters.setdefault("rx_near", 0)
+        self.pub_pose = declare_remote_publisher(session, keys.pose_key(team, robot_id))
+        self.sub_poses: list = []
+
+    def subscribe(self, x: float, y: float) -> None:
+        if self.all_poses:
+            self.sub_poses = [self.session.declare_subscriber(keys.all_poses_key(self.team),
+                                                              self._on_pose)]
+        else:
+            self.sub_poses = [self.session.declare_subscriber(keys.pose_key(self.team, rid),
+                                                              self._on_pose)
+                              for rid in sorted(self.full_ids)]
+            self.follow(x, y)
+
+    # --- Zenoh callbacks (zenoh threads) ------------------------------------------------
+    def _decode(self, sample) -> Pose | None:
+        p = decode_or_reject(partial(pose_on_key, sample.key_expr), sample.payload,
+                             self.rejects, "pose")
+        if p is None:
+            self.counters["zenoh_errors"] += 1
+        return p
+
+    def _on_pose(self, sample) -> None:
+        self.counters["rx_pose"] += 1
+        p = self._decode(sample)
+        if p is None or p.robot_id == self.rid:
+            return
+        now = self.clock.now()
+        fresh = self.poses.offer(p, now, self.rejects)
+        if p.robot_id == self.leader.leader_id:
+            self.leader.offer(p, now)
+            if fresh and self.recording:
+                self.leader_rx_ages.append(self.clock.to_wall(now - p.stamp))
+                self.leader_rx.append((p.seq, now))
+
+    def _on_near(self, sample) -> None:
+        """A decimated pose on a cell around us: for the neighbour table only (the ones we
+        hear at the full rate are skipped before decoding)."""
+        self.counters["rx_near"] += 1
+        try:
+            if keys.robot_id_from_key(sample.key_expr) in self.full_ids:
+                return
+        except ProtocolError:
+            pass                          # rejected by the decode below
+        p = self._decode(sample)
+        if p is not None:
+            self.poses.offer(p, self.clock.now(), self.rejects)
+
+    # --- loop thread ----------------------------------------------------------------------
+    def follow(self, x: float, y: float) -> None:
+        """Subscribe to the cells that came within the rule's square, then drop the ones
+        that left it."""
+        added, removed = self.hood.update(x, y)
+        for cell in sorted(added):
+            try:
+                self.near_subs[cell] = self.session.declare_subscriber(
+                    keys.near_cell_key(self.team, *cell), self._on_near)
+            except Exception:
+                self.counters["zenoh_errors"] += 1
+                self.hood.retry(cell)
+        for cell in removed:
+            sub = self.near_subs.pop(cell, None)
+            if sub is not None:
+                try:
+                    sub.undeclare()
+                except Exception:
+                    pass
+        if added or removed:
+            self.counters["near_resubscribes"] = self.counters.get("near_resubscribes", 0) + 1
+
+    def neighbours_now(self, now: float):
+        """(K, 2) positions of the other robots now for the safety filter; a neighbour
+        heard only on the near keys that is stale and predicted outside our cells is
+        forgotten (it left; its pose gate stays, so it is checked as before on return)."""
+        with self.poses.lock:
+            others = [p for rid, p in self.poses.items() if rid != self.rid]
+        pts = neighbour_positions(others, now)
+        hood = self.hood
+        if hood is not None:
+            gone = [p.robot_id for i, p in enumerate(others)
+                    if p.robot_id not in self.full_ids and now - p.stamp > self.near_stale
+                    and not hood.covers(pts[i, 0], pts[i, 1])]
+            if gone:
+                with self.poses.lock:
+                    for rid in gone:
+                        self.poses.pop(rid, None)
+                self.counters["near_forgotten"] = self.counters.get("near_forgotten", 0) + len(gone)
+                keep = [i for i, p in enumerate(others) if p.robot_id not in gone]
+                pts = pts[keep]
+        return pts
+
+    def followers_heard(self, now: float) -> dict[int, State] | None:
+        """A leader's direct followers it hears from and that are running (their newest
+        pose at most HEARD_WITHIN old, not halted): the ones it waits for if they fall
+        behind (formation.core.planner).  A dead or frozen follower is not waited for."""
+        if not self.follower_ids:
+            return None
+        out = {}
+        for rid in self.follower_ids:
+            p = self.poses.get(rid)
+            if p is not None and now - p.stamp <= HEARD_WITHIN and p.mode not in HALTED_MODES:
+                out[rid] = State(p.x, p.y, p.theta, p.v, p.w)
+        return out
+
+    def publish(self, now: float, own: State, mode: str) -> None:
+        """Our pose (and ``mode``) at clock time ``now`` on our key, every NEAR_EVERY-th tick on our cell's
+        near key too; the subscriptions follow us."""
+        # seq: the clock-grid tick index of the put (at least +1), so it stays monotone
+        # across a restart of this process: a follower's leader estimate drops a seq not
+        # newer than the newest, so a restarted leader counting from 1 again would be
+        # ignored until it passed its old self
+        self.seq = max(self.seq + 1, math.floor(now / self.T))
+        if self.recording:
+            self.pose_puts.append((self.seq, self.clock.now()))
+        try:
+            payload = Pose(self.rid, self.seq, now, own.x, own.y, own.theta,
+                           own.v, own.w, mode).encode()
+            self.pub_pose.put(payload)
+        except Exception:
+            self.counters["zenoh_errors"] += 1
+            return
+        if self.hood is None:
+            return
+        self.follow(own.x, own.y)
+        self.near_count -= 1
+        if self.near_count <= 0:
+            self.near_count = NEAR_EVERY
+            self._put_near(own, payload)
+
+    def _put_near(self, own: State, payload) -> None:
+        cell = self.hood.cell_of(own.x, own.y)
+        if cell != self.near_cell:
+            self.near_cell, self.near_key = cell, keys.near_key(self.team, self.rid, *cell)
+        try:
+            self.session.put(self.near_key, payload, allowed_destination=_REMOTE)
+        except Exception:
+            self.counters["zenoh_errors"] += 1
