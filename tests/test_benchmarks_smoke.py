@@ -63,3 +63,69 @@ def test_benchmarks_quick(tmp_path):
     figures = [row["figure"] for row in res["summary"]]
     assert any(f.startswith("loop 100Hz") for f in figures) and any("simulate 3" in f for f in figures)
     assert "| figure" in p.stdout
+
+
+@pytest.mark.slow
+def test_floor_process_pulls_poses_and_reports_cpu_by_thread():
+    """benchmarks.floor (issue 14, point 5) as benchmarks.scale runs it: a Zenoh peer on
+    127.0.0.1 (here the test's session) puts robot 2's leader pose at 100 Hz and a
+    neighbour's pose on a near cell around robot 2; the floor copying robot 2's
+    subscriptions must tick, pull both, send and receive its UDP datagram every tick and
+    report its CPU by thread."""
+    import threading
+    import time
+
+    from formation.core.neighbourhood import Neighbourhood
+    from formation.scenario import load
+    from protocol import keys
+    from protocol.messages import Pose
+    from protocol.zenoh_config import free_tcp_port, open_session, peer_config
+
+    scenario = ROOT / "scenarios" / "paper-static.toml"
+    scn = load(scenario)
+    x2, y2 = scn.robot_by_id(2).start[:2]
+    cell = Neighbourhood.for_scenario(scn).cell_of(x2, y2)
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    team = "floorsmoke"
+    session = open_session(peer_config(listen=[ep]))
+    epoch = time.monotonic()
+    duration = 1.5
+    p = subprocess.Popen([sys.executable, "-m", "benchmarks.floor", "--connect", ep, "--team", team,
+                          "--scenario", str(scenario), "--as-robot", "2", "--epoch", repr(epoch),
+                          "--duration", repr(duration)],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    done = threading.Event()
+
+    def publish():
+        lead = session.declare_publisher(keys.pose_key(team, 1))
+        near = keys.near_key(team, 3, *cell)
+        k = 0
+        while not done.is_set():
+            k += 1
+            t = time.monotonic() - epoch
+            lead.put(Pose(1, k, t, 5.0, 5.0, 0.0, 0.3, 0.0, "run").encode())
+            if k % 20 == 0:
+                session.put(near, Pose(3, k, t, x2 + 0.5, y2, 0.0, 0.3, 0.0, "run").encode())
+            time.sleep(0.01)
+    th = threading.Thread(target=publish, daemon=True)
+    th.start()
+    try:
+        out, err = p.communicate(timeout=60)
+    finally:
+        done.set()
+        th.join(timeout=5)
+        session.close()
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err[-3000:]
+    r = json.loads(out.strip().splitlines()[-1])
+    assert r["kind"] == "floor" and r["full_rate_ids"] == [1] and r["near_cells"] >= 1
+    assert r["ticks"] >= 0.5 * r["rate_hz"] * duration, r
+    assert r["udp_rx"] >= 0.9 * r["ticks"], r                # one datagram back per tick
+    assert r["rx_full"] > 0.3 * r["ticks"] and r["rx_near"] > 0 and r["decode_errors"] == 0, r
+    assert r["rx_per_s"] is not None and 30 < r["rx_per_s"] < 300, r
+    age = r["leader_age_at_pull_ms"]
+    assert age["n"] == r["rx_full"] and 0 < age["p50"] <= age["p99"] <= age["max"], age
+    threads = r["cpu_by_thread_s"]
+    assert threads.get("main", 0) > 0 and any(t in threads for t in ("rx", "tx", "net", "acc")), threads
+    assert r["cpu_loop"] is not None and 0 < r["cpu_loop"] < 1, r
