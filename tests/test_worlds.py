@@ -49,6 +49,27 @@ def test_worlds_cli_bad_seeds_is_one_line(tmp_path):
 @pytest.mark.parametrize("family,seed", [("clutter", 3), ("clutter", 6), ("passage", 1),
                                          ("passage", 5), ("passage", 8), ("movers", 2)])
 def test_world_succeeds(family, seed):
+    _succeeds(family, seed)
+
+
+# team draws that failed with followers of followers: two robots racing back to their
+# slots ran into each other (team-7), and followers stopped out of their slots after a
+# leader that curled round its goal turned the formation round (team-33: the chained
+# slots, in their leaders' frames, landed on the other robots)
+@pytest.mark.parametrize("family,seed", [("team", 7), ("team", 33)])
+def test_team_world_succeeds(family, seed):
+    _succeeds(family, seed)
+
+
+# a gap the triangle takes as a column: the follower with the nearer column place came
+# to the gap second, queued behind the other, and the leader stopped for it beyond the
+# gap, holding the column in it for good
+@pytest.mark.parametrize("family,seed", [("passage", 46)])
+def test_column_queue_world_succeeds(family, seed):
+    _succeeds(family, seed)
+
+
+def _succeeds(family, seed):
     scn = worlds.world(family, seed)
     r = sim.run(scn)
     m = compute_metrics(scn, r.cols, r.wall_time)

@@ -32,10 +32,11 @@ from .hold_guard import HoldGuard
 from .kanayama import kanayama, tracking_error
 from .overload import OverloadMonitor
 from .params import RobotParams
-from .planner import LeaderPlanner
+from .planner import WAIT_FROM, LeaderPlanner
 from .safe_stop import SafeStop
 from .sliding_mode import SlidingModeController
-from .slot import FollowerPlanner, Trail, column_distances, segment_gap, slot_point
+from .slot import (COLUMN_SPACING, FollowerPlanner, Trail, column_distances, segment_gap,
+                   slot_point)
 
 REST_SPEED = 0.02        # m/s and rad/s below which a robot counts as at rest
 SLOT_TOLERANCE = 0.1     # m, a follower this close to its slot (and at rest) is done
@@ -170,8 +171,13 @@ class Agent:
         """The largest distance of a direct follower (``followers``: id -> State, only
         the ones heard from and running) from its slot of our pose (eq. 22), or from the
         way between that slot and its column place (a contracted formation,
-        formation.core.slot), whichever is nearer."""
+        formation.core.slot), whichever is nearer; or, nearer than WAIT_FROM to our trail
+        between its column place and one place behind the last of our followers', from
+        that trail: queued in the column behind another follower that came first, it
+        follows, and a leader that stopped for it would hold the whole column in the gap
+        (one stopped beside the trail, farther, is still waited for)."""
         lag = 0.0
+        queue = max(self.follower_columns.values(), default=0.0) + COLUMN_SPACING
         for rid, f in followers.items():
             ls = self.follower_slots.get(rid)
             if ls is not None and f is not None:
@@ -182,6 +188,11 @@ class Agent:
                 else:
                     cx, cy, _ = self.trail.point(own.x, own.y, own.theta, col)
                     gap = segment_gap(sx, sy, cx, cy, f.x, f.y)
+                    if gap > WAIT_FROM:            # in the column, behind its place?
+                        queued = self.trail.distance_to(own.x, own.y, own.theta, col, queue,
+                                                        f.x, f.y)
+                        if queued < WAIT_FROM:
+                            gap = queued
                 lag = max(lag, gap)
         return lag
 

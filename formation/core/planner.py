@@ -15,6 +15,10 @@ reference like a unicycle; the result is the leader's reference (x, y, theta, v,
   stalling in the local minimum in front of it;
 * eq. (11): v = k_p (u . heading), w = k_theta (atan2(u) - theta), clipped to the
   speed and turn-rate limits and rate-limited (max_accel, angular acceleration);
+* heading for the goal in free space (and within 1 m of it anywhere), the speed is no
+  more than lets the turn-rate limit curve onto the goal on one arc, so a leader whose
+  formation limits its turn rate does not overshoot and curl back round the goal, which
+  swings the whole formation round at the end;
 * the leader waits for its followers: with ``lag`` the largest distance of a direct
   follower from its slot, the forward speed and the turn rate are scaled by
   1 - (lag - WAIT_FROM) / WAIT_SPAN (clipped to [0, 1]), so a follower that fell behind (a leader-pose outage, a freeze)
@@ -83,6 +87,7 @@ class LeaderPlanner:
         self.mode = "field"       # "field" -> "guide" (local minimum) -> "stopped"
         self._best = math.inf
         self._since = 0.0         # s of driving since the last PROGRESS_GAIN
+        self._repelled = False    # an obstacle was within the field's influence (field)
 
     def set_guide(self, guide) -> None:
         """The guide (formation.core.guide.NavigationField) for local minima; None if
@@ -184,6 +189,7 @@ class LeaderPlanner:
             rx += mag * nx
             ry += mag * ny
             side += mag * (ex * (-dy) - ey * (-dx))          # cross(goal dir, to obstacle)
+        self._repelled = active
         if c["vortex"] and active:
             if self.sense == 0:
                 self.sense = 1 if side >= 0.0 else -1
@@ -231,16 +237,20 @@ class LeaderPlanner:
             if self.mode == "guide":          # the path cuts no corner into a disc
                 near = obstacles_near(self.x, self.y, obstacles, self.body, self.robot_margin)
             if neighbours is not None and len(neighbours):
-                near += robots_near(self.x, self.y, neighbours, self.body, self.robot_margin)
+                near += robots_near(self.x, self.y, neighbours, self.body, self.robot_margin,
+                                    c["max_accel"])
             if near:
                 v_des = min(v_des, speed_bound(near, ct, st))
             w_max = c["max_turn_rate"]
             if self.reach > 0:        # keep every slot's speed within the followers' limit
                 w_max = min(w_max, max(0.05, (SLOT_SPEED_SHARE * self.follower_speed - self.v) / self.reach))
             w_des = min(w_max, max(-w_max, w_des))
-            if dist < 1.0:            # near the goal: no faster than the turn limit can
+            if dist < 1.0 or (self.mode == "field" and not self._repelled):
+                # heading for the goal: no faster than the turn limit can curve onto it on
+                # one arc (radius dist / (2 sin off)); faster, the leader overshoots and
+                # orbits or curls back, and the formation swings round the goal with it
                 off = abs(math.sin(wrap(math.atan2(self.gy - self.y, self.gx - self.x)
-                                        - self.theta)))     # curve onto it (else it orbits)
+                                        - self.theta)))
                 if off > 1e-3:
                     v_des = min(v_des, w_max * dist / (2.0 * off))
         dv = c["max_accel"] * dt

@@ -13,15 +13,25 @@ robots), then steered like eq. (11).  The reference never reverses: if the slot 
 just behind, it waits for the slot to come; farther behind, it turns toward it.  Heading and (v, w) are therefore those of a
 unicycle, and when an obstacle is no longer near the k_slot term brings it back.
 
+At rest in the slot (the leader at rest, the reference within ALIGN_RADIUS of the slot)
+the reference turns in place to the leader's heading, as eq. (22)'s formation has it
+(theta_j = theta_i): a follower's heading is the frame of its own followers' slots, so
+a follower that stopped with the heading it arrived with would put every slot down its
+chain somewhere else (and its followers into each other).
+
 Safety filter (a first-order control-barrier condition per obstacle/robot): with h the
 surface distance minus the safety margin and n the unit normal pointing away,
 require n . (u - v_obstacle) >= -gamma h; a violated condition is fixed by the smallest
-push along n.  The reference moves along its heading, not along u, so on a filtered tick
-its forward speed is also capped to what keeps every condition along that heading
-(``speed_bound``; the leader planner caps its speed the same way toward the other
-robots).  In a 50-robot V formation (formation.generate.v_formation(50)) the follower cap
-took the robot-robot collisions of `formation simulate` from 15 to 2, the leader's (which
-had driven into stopped followers) to 0.
+push along n.  Toward another robot (heard as a position only, so taken as standing)
+the allowed closing speed is shared: each robot takes half of gamma h, and no more than
+brakes its half to rest within h / 2 at its deceleration limit (``closing_limit``), so
+two robots racing toward each other (one back to its slot) stop short of each other.
+The reference moves along its heading, not along u, so on a filtered tick its forward
+speed is also capped to what keeps every condition along that heading (``speed_bound``;
+the leader planner caps its speed the same way toward the other robots).  In a 50-robot
+V formation (formation.generate.v_formation(50)) the follower cap took the robot-robot
+collisions of `formation simulate` from 15 to 2, the leader's (which had driven into
+stopped followers) to 0.
 
 Contraction (gaps narrower than the formation).  A slot that an obstacle makes unsafe
 (the slot within body + margin of a static disc, or the disc between the slot and
@@ -53,6 +63,8 @@ CONTRACT_AHEAD = 2.0    # s: slots are checked at the leader's pose now and this
 COLUMN_SPACING = 1.1    # m between robots in the column (2 bodies + margin + 0.4)
 TRAIL_STEP = 0.05       # m between stored trail points
 TRAIL_POINTS = 800      # 40 m of trail
+REST = 0.02             # m/s and rad/s below which the leader counts as at rest
+ALIGN_RADIUS = 0.05     # m: a reference this near its slot, the leader at rest, aligns
 
 
 def column_distances(scn) -> dict[int, float]:
@@ -101,6 +113,21 @@ class Trail:
         if not pts or math.hypot(x - pts[-1][0], y - pts[-1][1]) >= TRAIL_STEP:
             pts.append((x, y))
 
+    def distance_to(self, x: float, y: float, theta: float, d0: float, d1: float,
+                    px: float, py: float) -> float:
+        """Distance from (px, py) to the trail behind (x, y) between ``d0`` and ``d1``
+        metres back along it (straight back along ``theta`` beyond the stored trail)."""
+        ax, ay, _ = self.point(x, y, theta, d0)
+        best = math.hypot(px - ax, py - ay)
+        done = d0
+        step = 0.25
+        while done < d1:                       # a polyline through points step apart
+            done = min(d1, done + step)
+            bx, by, _ = self.point(x, y, theta, done)
+            best = min(best, segment_gap(ax, ay, bx, by, px, py))
+            ax, ay = bx, by
+        return best
+
     def point(self, x: float, y: float, theta: float, dist: float) -> tuple[float, float, float]:
         """The point ``dist`` behind (x, y) along the trail, and the trail's heading there
         (straight back along ``theta`` beyond the stored trail)."""
@@ -143,12 +170,12 @@ def slot_velocity(thl, vl, wl, separation, bearing, d=0.0):
 
 def speed_bound(near, ct: float, st: float) -> float:
     """The largest forward speed along the heading (ct, st) that keeps every barrier
-    condition in ``near`` ((dx, dy, reach, ovx, ovy): reference minus centre, radius +
+    condition in ``near`` ((dx, dy, reach, ovx, ovy, brake): reference minus centre, radius +
     body + margin, the other's velocity).  A unicycle moves along its heading, not along
     u, so u meeting n . (u - v_o) >= -gamma h does not make the robot's own motion meet
     it (while it turns toward u it may still head into the other)."""
     bound = math.inf
-    for dx, dy, reach, ovx, ovy in near:
+    for dx, dy, reach, ovx, ovy, brake in near:
         dc = math.hypot(dx, dy)
         h = dc - reach
         if h > SENSE_RANGE or dc < 1e-9:
@@ -156,13 +183,26 @@ def speed_bound(near, ct: float, st: float) -> float:
         nx, ny = dx / dc, dy / dc
         toward = -(nx * ct + ny * st)              # > 0: the heading closes the distance
         if toward > 1e-9:
-            bound = min(bound, max(0.0, (GAMMA * h + nx * ovx + ny * ovy) / toward))
+            bound = min(bound, max(0.0, (closing_limit(h, brake) + nx * ovx + ny * ovy) / toward))
     return bound
 
 
+def closing_limit(h: float, brake: float) -> float:
+    """The speed at which the robot may close a barrier distance h: GAMMA h toward an
+    obstacle (``brake`` 0); toward another robot (``brake`` > 0: our deceleration limit)
+    half of it, the other robot running the same filter (each takes half of the closing
+    speed), and no more than stops our half within h/2 at ``brake``
+    (sqrt(brake h / 2)): the first-order condition alone asks, at a robot's top speed,
+    for more deceleration than the reference has, and two robots closing at full speed
+    then run into each other."""
+    if brake <= 0.0:
+        return GAMMA * h
+    return min(0.5 * GAMMA * h, math.sqrt(0.5 * brake * max(0.0, h)))
+
+
 def obstacles_near(x: float, y: float, obstacles, body: float, margin: float) -> list:
-    """Barrier conditions (dx, dy, reach, ovx, ovy) of the obstacles near (x, y) (per-axis
-    box): reference minus centre; reach = radius + body + margin."""
+    """Barrier conditions (dx, dy, reach, ovx, ovy, 0) of the obstacles near (x, y)
+    (per-axis box): reference minus centre; reach = radius + body + margin."""
     far = body + margin + SENSE_RANGE
     near = []
     for cx, cy, ro, ovx, ovy in obstacle_rows(obstacles):
@@ -171,24 +211,24 @@ def obstacles_near(x: float, y: float, obstacles, body: float, margin: float) ->
         if abs(dx) < box:
             dy = y - cy
             if abs(dy) < box:
-                near.append((dx, dy, ro + body + margin, ovx, ovy))
+                near.append((dx, dy, ro + body + margin, ovx, ovy, 0.0))
     return near
 
 
 def barrier_filter(ux: float, uy: float, near) -> tuple[float, float, bool]:
     """Apply the barrier conditions in ``near`` in order, each to the u left by the
-    previous one: n . (u - v_o) >= -GAMMA h, a violation fixed by the smallest push along
-    n.  Returns (ux, uy, whether any condition changed u)."""
+    previous one: n . (u - v_o) >= -closing_limit(h), a violation fixed by the smallest
+    push along n.  Returns (ux, uy, whether any condition changed u)."""
     filtered = False
     hypot = math.hypot
-    for dx, dy, reach, ovx, ovy in near:
+    for dx, dy, reach, ovx, ovy, brake in near:
         dc = hypot(dx, dy)
         h = dc - reach
         if h > SENSE_RANGE or dc < 1e-9:
             continue
         nx, ny = dx / dc, dy / dc
         rate = nx * (ux - ovx) + ny * (uy - ovy)
-        need = -GAMMA * h
+        need = -GAMMA * h if brake <= 0.0 else -closing_limit(h, brake)
         if rate < need:                      # the smallest push along n
             ux += (need - rate) * nx
             uy += (need - rate) * ny
@@ -196,9 +236,11 @@ def barrier_filter(ux: float, uy: float, near) -> tuple[float, float, bool]:
     return ux, uy, filtered
 
 
-def robots_near(x: float, y: float, neighbours, body: float, margin: float) -> list:
-    """Barrier conditions (dx, dy, reach, 0, 0) of the other robots near (x, y) (per-axis
-    box); ``neighbours``: (K, 2) xy, an array or a list of pairs."""
+def robots_near(x: float, y: float, neighbours, body: float, margin: float,
+                brake: float) -> list:
+    """Barrier conditions (dx, dy, reach, 0, 0, brake) of the other robots near (x, y)
+    (per-axis box); ``neighbours``: (K, 2) xy, an array or a list of pairs; ``brake``:
+    our deceleration limit (closing_limit)."""
     pairs = neighbours
     if not isinstance(pairs, list) and hasattr(pairs, "tolist"):    # numpy (K, 2)
         pairs = pairs.tolist()
@@ -210,7 +252,7 @@ def robots_near(x: float, y: float, neighbours, body: float, margin: float) -> l
         if abs(dx) < box:
             dy = y - ny
             if abs(dy) < box:
-                out.append((dx, dy, reach, 0.0, 0.0))
+                out.append((dx, dy, reach, 0.0, 0.0, brake))
     return out
 
 
@@ -233,7 +275,7 @@ class FollowerPlanner:
         if reach > 0:
             self.angular_accel = min(ANGULAR_ACCEL, 2.0 * cfg["max_accel"] / reach)
         self.filtered = False        # the safety filter changed u on the last tick
-        self._near: list = []        # its barrier conditions (dx, dy, reach, ovx, ovy)
+        self._near: list = []        # its barrier conditions (dx, dy, reach, ovx, ovy, brake)
         self.slot_xy = (self.x, self.y)      # the commanded slot of the last tick (step)
         self.nominal_xy = self.slot_xy       # its eq.-(22) slot
         self.column = None           # m behind the leader in the column; None: no contraction
@@ -332,7 +374,7 @@ class FollowerPlanner:
         uy = fvy + self.k_slot * (sy - y)
         near = obstacles_near(x, y, obstacles, self.body, self.margin)
         if neighbours is not None:
-            near += robots_near(x, y, neighbours, self.body, self.margin)
+            near += robots_near(x, y, neighbours, self.body, self.margin, self.max_accel)
         ux, uy, self.filtered = barrier_filter(ux, uy, near)
         self._near = near
         return ux, uy
@@ -359,14 +401,18 @@ class FollowerPlanner:
             motion = self._contracted(leader, motion, obstacles, dt)
         self.slot_xy = motion[:2]
         ux, uy = self.desired_velocity(motion, obstacles, neighbours)
+        if (abs(leader.v) < REST and abs(leader.w) < REST and not self.filtered
+                and math.hypot(motion[0] - self.x, motion[1] - self.y) < ALIGN_RADIUS):
+            # at rest in the slot: take the leader's heading (the formation at rest), which
+            # places this robot's own followers' slots where the formation has them
+            err = wrap(leader.theta - self.theta)
+            return self._advance(0.0, self._turn(err), dt)
         speed = math.hypot(ux, uy)
         ct, st = math.cos(self.theta), math.sin(self.theta)
         if speed > 1e-3:
             heading = math.atan2(uy, ux)
             err = wrap(heading - self.theta)
-            # turn toward u no faster than the angular-acceleration limit can brake
-            turn = math.copysign(min(K_THETA * abs(err),
-                                     math.sqrt(1.6 * self.angular_accel * abs(err))), err)
+            turn = self._turn(err)
             if math.cos(err) > 0.0:
                 v_des = ux * ct + uy * st                    # eq. (11), k_p = 1
                 if self.filtered:
@@ -381,6 +427,12 @@ class FollowerPlanner:
         else:
             v_des = w_des = 0.0
         return self._advance(v_des, w_des, dt)
+
+    def _turn(self, err: float) -> float:
+        """Turn rate toward a heading ``err`` away, no faster than the angular-acceleration
+        limit can brake."""
+        return math.copysign(min(K_THETA * abs(err),
+                                 math.sqrt(1.6 * self.angular_accel * abs(err))), err)
 
     def _advance(self, v_des: float, w_des: float, dt: float):
         v, w, th = self.v, self.w, self.theta

@@ -87,3 +87,22 @@ def test_formation_offsets_follow_chains():
     assert np.allclose(offsets, expected, atol=1e-6)
     assert np.allclose(formation_offsets(scn, 2), [(-1.5, 0.0)], atol=1e-9)
     assert formation_offsets(scn, 4) == []
+
+
+def test_leader_of_a_wide_formation_curves_onto_its_goal_without_a_loop():
+    """A formation's reach limits the leader's turn rate; a goal off its heading is
+    reached on one arc (a turn of twice the bearing), not by overshooting and curling back,
+    which swings every slot round the goal at the end."""
+    free = obstacles()
+    for goal in ((6.0, 3.0), (4.0, -2.5), (8.0, 3.0)):
+        p = LeaderPlanner((0, 0, 0), goal, CFG, clearance=0.2, reach=4.5)
+        turned, prev = 0.0, p.theta
+        for _ in range(12000):
+            p.step(free, 0.01)
+            turned += abs(p.theta - prev)
+            prev = p.theta
+            if p.arrived:
+                break
+        assert p.arrived, goal
+        assert turned < 2 * abs(math.atan2(goal[1], goal[0])) + 0.15, (goal, turned)
+
