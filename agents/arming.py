@@ -11,9 +11,9 @@ from __future__ import annotations
 import math
 import time
 
-from agents import runtime
 from agents.estimator import estimate_own
 from agents.loop import FixedRateLoop
+from formation import runtime
 from protocol import keys
 from protocol.zenoh_config import declare_alive
 

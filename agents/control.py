@@ -14,7 +14,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from agents import faults, runtime
+from agents import faults
+from formation import runtime
 from formation.core.agent import Agent, State
 
 

@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents import arming, faults, runtime
+from agents import arming, faults
 from agents.arming import ArmError, arm_limit  # noqa: F401 (the process's errors, tests)
 from agents.axes import AxisSupervisor
 from agents.command import CommandOutput
@@ -55,6 +55,7 @@ from agents.loop import FixedRateLoop, LoopTiming
 from agents.poses import PoseExchange
 from agents.recorder import Recorder
 from agents.status import StatusReporter, StatusSchedule
+from formation import runtime
 from formation.core.agent import State
 from formation.core.obstacles import propagated
 from formation.core.odometry import OwnEstimate

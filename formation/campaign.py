@@ -298,13 +298,7 @@ def run(args) -> int:
     scn = load(args.scenario)
     if args.runs < 1 or (args.speed is not None and not (0 < args.speed <= 4)):
         raise UsageError("--runs must be >= 1 and --speed in (0, 4]")
-    classes = LAUNCH_CLASSES if args.launch else SIM_CLASSES
-    if args.classes:
-        wanted = tuple(args.classes.split(","))
-        bad = [c for c in wanted if c not in classes]
-        if bad:
-            raise UsageError(f"--classes: unknown {bad[0]!r} (known: {', '.join(classes)})")
-        classes = wanted
+    classes = _classes(args)
     if args.duration is not None:          # plans are drawn inside the run that happens
         if not args.duration > 0:
             raise UsageError("--duration must be > 0")
@@ -343,6 +337,27 @@ def run(args) -> int:
     (out / "campaign.json").write_text(json.dumps(
         {"scenario": scn.name, "seed": args.seed, "launch": args.launch, "runs": results},
         indent=1) + "\n")
+    failed = _report(results, out)
+    return EXIT_SAFETY if failed else 0
+
+
+def _classes(args) -> tuple:
+    """The fault classes drawn from: --classes, else every class of the mode."""
+    from protocol.errors import UsageError
+
+    classes = LAUNCH_CLASSES if args.launch else SIM_CLASSES
+    if args.classes:
+        wanted = tuple(args.classes.split(","))
+        bad = [c for c in wanted if c not in classes]
+        if bad:
+            raise UsageError(f"--classes: unknown {bad[0]!r} (known: {', '.join(classes)})")
+        classes = wanted
+    return classes
+
+
+def _report(results: list[dict], out: Path) -> list[dict]:
+    """The table, the failed runs (the first 20) and the summary line on stdout; the
+    failed runs."""
     print(table(results))
     failed = [r for r in results if not r["ok"]]
     for r in failed[:20]:
@@ -351,7 +366,7 @@ def run(args) -> int:
               f" -> collisions {r.get('collisions')}, envelope {r.get('envelope_violations')}, "
               f"late {r.get('late')} {r.get('error', '')}")
     print(f"campaign: {len(results) - len(failed)} of {len(results)} runs passed -> {out / 'campaign.json'}")
-    return EXIT_SAFETY if failed else 0
+    return failed
 
 
 def register_cli(sub) -> None:

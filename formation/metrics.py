@@ -201,16 +201,51 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float,
     t = grid.t
     T, N = len(t), len(ids)
     body = float(scn.robot["body_radius"])
-    X, Y = grid["x"], grid["y"]
+    min_clear, coll_obs, coll_by_robot = _obstacle_contacts(scn, t, grid["x"], grid["y"], body, N)
+    min_center, coll_rob = _robot_contacts(grid["x"], grid["y"], body, T, coll_by_robot)
+    # --- physical envelope (true state) ---
+    V, W = np.abs(grid["v"]), np.abs(grid["w"])
+    env_events = _envelope_events(scn, V, W, T, N)
+    robots = _robots(scn, grid, slots, V, W, body, min_clear, min_center, coll_by_robot,
+                     env_events)
+    sim_time = _num(t[-1]) if T else 0.0
+    wall = float(wall_time)
+    overall_center = np.min(min_center) if N else np.inf
+    return {
+        "scenario": scn.name,
+        "sim_time": sim_time,
+        "wall_time": wall,
+        "collisions": coll_obs + coll_rob,
+        "min_obstacle_clearance": _num(np.min(min_clear)) if N else None,
+        "min_robot_distance": _num(overall_center - 2 * body),
+        "robots": robots,
+        # extra keys
+        "real_time_factor": _num(sim_time / wall) if wall > 0 and sim_time is not None else None,
+        "ticks": T,
+        "collisions_obstacle": coll_obs,
+        "collisions_robot": coll_rob,
+        "min_robot_center_distance": _num(overall_center),
+        "envelope_violations": int(env_events.sum()),
+        "formation_error_rms_by_depth": _worst_by_depth(scn, robots),
+        "outcomes": {str(spec.id): robots[str(spec.id)]["outcome"] for spec in scn.robots},
+    }
 
-    # --- tracking (eq. 56) ---
-    ex = grid["x_ref"] - X
-    ey = grid["y_ref"] - Y
-    eth = wrap_angle(grid["theta_ref"] - grid["theta"])
-    rmse_x, rmse_y, rmse_th = _rms(ex), _rms(ey), _rms(eth)
-    tau_rms = np.sqrt((_rms(grid["tau_right"]) ** 2 + _rms(grid["tau_left"]) ** 2) / 2)
 
-    # --- robot-obstacle clearance and contact events ---
+def _worst_by_depth(scn: Scenario, robots: dict[str, dict[str, Any]]) -> dict[str, float]:
+    """Per chain depth (string), the largest formation_error_rms of its followers."""
+    by_depth: dict[int, list[float]] = {}
+    for spec in scn.robots:
+        if spec.role == "follower" and robots[str(spec.id)]["formation_error_rms"] is not None:
+            by_depth.setdefault(robots[str(spec.id)]["depth"], []).append(
+                robots[str(spec.id)]["formation_error_rms"])
+    return {str(d): max(v) for d, v in sorted(by_depth.items())}
+
+
+def _obstacle_contacts(scn: Scenario, t: np.ndarray, X: np.ndarray, Y: np.ndarray,
+                       body: float, N: int) -> tuple[np.ndarray, int, np.ndarray]:
+    """Robot-obstacle clearance and contact events: per robot the least clearance (body
+    circle to obstacle circle), the events in all, per robot the events."""
+    T = len(t)
     min_clear = np.full(N, np.inf)
     coll_obs = 0
     coll_by_robot = np.zeros(N, dtype=np.int64)      # contact events of each robot
@@ -227,8 +262,14 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float,
                 ev = _events(d2 < (body + rad[k]) ** 2)
                 coll_obs += int(ev.sum())
                 coll_by_robot += ev
+    return min_clear, coll_obs, coll_by_robot
 
-    # --- robot-robot distance and contact events ---
+
+def _robot_contacts(X: np.ndarray, Y: np.ndarray, body: float, T: int,
+                    coll_by_robot: np.ndarray) -> tuple[np.ndarray, int]:
+    """Robot-robot distance and contact events: per robot the least centre distance to any
+    other, the events in all (each robot's added to ``coll_by_robot``)."""
+    N = len(coll_by_robot)
     # (N, T) contiguous copies: row slices are contiguous, reductions along axis 1
     Xr, Yr = np.ascontiguousarray(X.T), np.ascontiguousarray(Y.T)
     min_pair_d2 = np.full(N, np.inf)      # per robot, squared centre distance to any other
@@ -249,21 +290,35 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float,
                 coll_rob += int(ev.sum())
                 coll_by_robot[i] += int(ev.sum())
                 coll_by_robot[i + 1 + touching] += ev
-    min_center = np.sqrt(min_pair_d2)
+    return np.sqrt(min_pair_d2), coll_rob
 
-    # --- formation ---
-    ferr = formation_errors(scn, grid)
-    cmd_err = commanded_errors(scn, grid, slots)
-    depth = chain_depths(scn)
 
-    # --- physical envelope (true state) ---
+def _envelope_events(scn: Scenario, V: np.ndarray, W: np.ndarray, T: int, N: int) -> np.ndarray:
+    """Per robot the transitions into |v| or |w| above its role's limit + 10 %."""
     from formation.core.envelope import MARGIN, role_limits
-    V, W = np.abs(grid["v"]), np.abs(grid["w"])
     env_events = np.zeros(N, dtype=np.int64)
     if T:
         lim = np.array([role_limits(scn, r.role) for r in scn.robots]) * (1.0 + MARGIN)
         env_events = _events((V > lim[:, 0]) | (W > lim[:, 1]))
+    return env_events
 
+
+def _robots(scn: Scenario, grid: Grid, slots, V, W, body: float, min_clear, min_center,
+            coll_by_robot, env_events) -> dict[str, dict[str, Any]]:
+    """The per-robot entries of metrics.json (keys in their order), by id (string)."""
+    t = grid.t
+    T = len(t)
+    X, Y = grid["x"], grid["y"]
+    # --- tracking (eq. 56) ---
+    ex = grid["x_ref"] - X
+    ey = grid["y_ref"] - Y
+    eth = wrap_angle(grid["theta_ref"] - grid["theta"])
+    rmse_x, rmse_y, rmse_th = _rms(ex), _rms(ey), _rms(eth)
+    tau_rms = np.sqrt((_rms(grid["tau_right"]) ** 2 + _rms(grid["tau_left"]) ** 2) / 2)
+    # --- formation ---
+    ferr = formation_errors(scn, grid)
+    cmd_err = commanded_errors(scn, grid, slots)
+    depth = chain_depths(scn)
     # --- goals ---
     tol = float(scn.planner["goal_tolerance"])
     robots: dict[str, dict[str, Any]] = {}
@@ -275,22 +330,9 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float,
             "rmse_theta": _num(rmse_th[k]),
         }
         if spec.role == "leader":
-            dist = np.hypot(X[:, k] - spec.goal[0], Y[:, k] - spec.goal[1])
-            hit = np.nonzero(dist <= tol)[0]
-            r["reached_goal"] = bool(len(hit))
-            r["time_to_goal"] = _num(t[hit[0]]) if len(hit) else None
-            finite = dist[np.isfinite(dist)]
-            r["final_distance_to_goal"] = _num(finite[-1]) if len(finite) else None
+            r.update(_goal(spec, X[:, k], Y[:, k], t, tol))
         else:
-            e = ferr[spec.id]
-            r["formation_error_rms"] = _num(_rms(e))
-            r["formation_error_max"] = _num(np.fmax.reduce(e)) if T else None
-            r["formation_error_median"] = _num(np.nanmedian(e)) if T else None
-            c = cmd_err.get(spec.id)
-            if c is not None:
-                r["slot_error_rms"] = _num(_rms(c))
-                r["slot_error_median"] = _num(np.nanmedian(c)) if T else None
-                r["slot_error_max"] = _num(np.fmax.reduce(c)) if T else None
+            r.update(_follower(ferr[spec.id], cmd_err.get(spec.id), T))
             r["depth"] = depth[spec.id]
         r["min_obstacle_clearance"] = _num(min_clear[k])
         r["max_speed"] = _num(np.fmax.reduce(V[:, k])) if T else None
@@ -303,32 +345,32 @@ def compute_metrics(scn: Scenario, cols: Mapping[str, Any], wall_time: float,
         r["outcome"] = _outcome(spec, r, grid, k, tol, ferr.get(spec.id),
                                 coll_by_robot[k])
         robots[str(spec.id)] = r
-    by_depth: dict[int, list[float]] = {}
-    for spec in scn.robots:
-        if spec.role == "follower" and robots[str(spec.id)]["formation_error_rms"] is not None:
-            by_depth.setdefault(depth[spec.id], []).append(robots[str(spec.id)]["formation_error_rms"])
+    return robots
 
-    sim_time = _num(t[-1]) if T else 0.0
-    wall = float(wall_time)
-    overall_center = np.min(min_center) if N else np.inf
-    return {
-        "scenario": scn.name,
-        "sim_time": sim_time,
-        "wall_time": wall,
-        "collisions": coll_obs + coll_rob,
-        "min_obstacle_clearance": _num(np.min(min_clear)) if N else None,
-        "min_robot_distance": _num(overall_center - 2 * body),
-        "robots": robots,
-        # extra keys
-        "real_time_factor": _num(sim_time / wall) if wall > 0 and sim_time is not None else None,
-        "ticks": T,
-        "collisions_obstacle": coll_obs,
-        "collisions_robot": coll_rob,
-        "min_robot_center_distance": _num(overall_center),
-        "envelope_violations": int(env_events.sum()),
-        "formation_error_rms_by_depth": {str(d): max(v) for d, v in sorted(by_depth.items())},
-        "outcomes": {str(spec.id): robots[str(spec.id)]["outcome"] for spec in scn.robots},
-    }
+
+def _goal(spec, x: np.ndarray, y: np.ndarray, t: np.ndarray, tol: float) -> dict[str, Any]:
+    """A leader's goal keys: reached, the first time within goal_tolerance, final distance."""
+    r: dict[str, Any] = {}
+    dist = np.hypot(x - spec.goal[0], y - spec.goal[1])
+    hit = np.nonzero(dist <= tol)[0]
+    r["reached_goal"] = bool(len(hit))
+    r["time_to_goal"] = _num(t[hit[0]]) if len(hit) else None
+    finite = dist[np.isfinite(dist)]
+    r["final_distance_to_goal"] = _num(finite[-1]) if len(finite) else None
+    return r
+
+
+def _follower(e: np.ndarray, c: np.ndarray | None, T: int) -> dict[str, Any]:
+    """A follower's formation error (true slot) and slot error (commanded slot) keys."""
+    r: dict[str, Any] = {}
+    r["formation_error_rms"] = _num(_rms(e))
+    r["formation_error_max"] = _num(np.fmax.reduce(e)) if T else None
+    r["formation_error_median"] = _num(np.nanmedian(e)) if T else None
+    if c is not None:
+        r["slot_error_rms"] = _num(_rms(c))
+        r["slot_error_median"] = _num(np.nanmedian(c)) if T else None
+        r["slot_error_max"] = _num(np.fmax.reduce(c)) if T else None
+    return r
 
 
 def safety_failures(metrics: Mapping[str, Any]) -> list[str]:

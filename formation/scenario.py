@@ -292,6 +292,33 @@ def parse(data: dict[str, Any], path: str = "<scenario>") -> Scenario:
     def err(where: str, what: str) -> ScenarioError:
         return ScenarioError(f"{path}: {where}: {what}")
 
+    sections, arrays = _read(data, path, err)
+    plant = dict(sections["plant"])
+    plant["mass"] = plant["mass"] or sections["robot"]["mass"]
+    plant["inertia"] = plant["inertia"] or sections["robot"]["inertia"]
+    robots = _robots(arrays["robots"], err)
+    by_id = {r.id: r for r in robots}
+    _check_leaders(robots, by_id, err)
+    for i, f in enumerate(arrays["can_faults"]):
+        if f["robot"] not in by_id:
+            raise err(f"can_faults[{i}].robot", f"robot {f['robot']} does not exist")
+    _check_process_faults(arrays["process_faults"], by_id, sections["scenario"]["duration"], err)
+    obstacles = tuple(ObstacleSpec(**o) for o in arrays["obstacles"])
+    _check_starts(robots, obstacles, sections["robot"]["body_radius"], err)
+    sc = sections["scenario"]
+    return Scenario(
+        path=path, name=sc["name"], duration=sc["duration"], seed=sc["seed"],
+        robot=sections["robot"], plant=plant, control=sections["control"],
+        planner=sections["planner"], follower=sections["follower"],
+        robots=tuple(robots), obstacles=obstacles,
+        extra={**{k: v for k, v in sections.items() if k not in
+                  {"scenario", "robot", "plant", "control", "planner", "follower"}},
+               **{k: tuple(v) for k, v in arrays.items() if k not in ("robots", "obstacles")}},
+    )
+
+
+def _read(data: dict[str, Any], path: str, err) -> tuple[dict, dict[str, list[dict[str, Any]]]]:
+    """Every section and array of tables checked against its schema (defaults filled in)."""
     known = set(SECTIONS) | set(ARRAYS)
     for key in data:
         if key not in known:
@@ -310,14 +337,14 @@ def parse(data: dict[str, Any], path: str = "<scenario>") -> Scenario:
             arrays[name] = [_section(it, schema, f"{name}[{i}]") for i, it in enumerate(items)]
     except ScenarioError as e:
         raise ScenarioError(f"{path}: {e}") from None
+    return sections, arrays
 
-    plant = dict(sections["plant"])
-    plant["mass"] = plant["mass"] or sections["robot"]["mass"]
-    plant["inertia"] = plant["inertia"] or sections["robot"]["inertia"]
 
+def _robots(items: list[dict[str, Any]], err) -> list[RobotSpec]:
+    """The [[robots]]: unique ids, a leader's keys or a follower's, at least one leader."""
     robots: list[RobotSpec] = []
     ids: set[int] = set()
-    for i, r in enumerate(arrays["robots"]):
+    for i, r in enumerate(items):
         where = f"robots[{i}]"
         if r["id"] in ids:
             raise err(f"{where}.id", f"duplicate robot id {r['id']}")
@@ -339,7 +366,11 @@ def parse(data: dict[str, Any], path: str = "<scenario>") -> Scenario:
         raise err("robots", "at least one [[robots]] entry is needed")
     if not any(r.role == "leader" for r in robots):
         raise err("robots", "no robot has role = \"leader\"")
-    by_id = {r.id: r for r in robots}
+    return robots
+
+
+def _check_leaders(robots: list[RobotSpec], by_id: dict[int, RobotSpec], err) -> None:
+    """Every follower's leader exists, is not itself, and the chain ends at a leader."""
     for i, r in enumerate(robots):
         if r.role != "follower":
             continue
@@ -355,11 +386,12 @@ def parse(data: dict[str, Any], path: str = "<scenario>") -> Scenario:
             seen.add(cur.id)
             cur = by_id[cur.leader]
 
-    for i, f in enumerate(arrays["can_faults"]):
-        if f["robot"] not in by_id:
-            raise err(f"can_faults[{i}].robot", f"robot {f['robot']} does not exist")
-    duration = sections["scenario"]["duration"]
-    for i, f in enumerate(arrays["process_faults"]):
+
+def _check_process_faults(faults: list[dict[str, Any]], by_id: dict[int, RobotSpec],
+                          duration: float, err) -> None:
+    """[[process_faults]]: a known target (normalised to "robot N" | "plant"), inside the
+    run, a duration for stop/restart only, one fault at a time per target."""
+    for i, f in enumerate(faults):
         where = f"process_faults[{i}]"
         try:
             rid = process_fault_robot(f["target"])
@@ -376,14 +408,16 @@ def parse(data: dict[str, Any], path: str = "<scenario>") -> Scenario:
         if f["kind"] != "kill" and f["duration"] is None:
             raise err(f"{where}.duration", f'missing required key for kind = "{f["kind"]}"')
     busy: dict[str, tuple[int, float]] = {}     # target -> (index, end of its last fault)
-    for i, f in sorted(enumerate(arrays["process_faults"]), key=lambda x: (x[1]["at"], x[0])):
+    for i, f in sorted(enumerate(faults), key=lambda x: (x[1]["at"], x[0])):
         j, until = busy.get(f["target"], (None, -math.inf))
         if f["at"] < until:
             raise err(f"process_faults[{i}].at", f"{f['target']} is still under process_faults[{j}] "
                       f"(until {'the end' if math.isinf(until) else f'{until:g} s'}), got {f['at']:g}")
         busy[f["target"]] = (i, math.inf if f["kind"] == "kill" else f["at"] + f["duration"])
-    obstacles = tuple(ObstacleSpec(**o) for o in arrays["obstacles"])
-    body = sections["robot"]["body_radius"]
+
+
+def _check_starts(robots: list[RobotSpec], obstacles: tuple, body: float, err) -> None:
+    """No robot starts inside an obstacle."""
     for i, r in enumerate(robots):
         for j, o in enumerate(obstacles):
             d = math.dist(r.start[:2], o.center)
@@ -391,16 +425,6 @@ def parse(data: dict[str, Any], path: str = "<scenario>") -> Scenario:
                 raise err(f"robots[{i}].start",
                           f"robot {r.id} starts inside obstacles[{j}] "
                           f"(distance {d:.2f} m < {o.radius + body:.2f} m)")
-    sc = sections["scenario"]
-    return Scenario(
-        path=path, name=sc["name"], duration=sc["duration"], seed=sc["seed"],
-        robot=sections["robot"], plant=plant, control=sections["control"],
-        planner=sections["planner"], follower=sections["follower"],
-        robots=tuple(robots), obstacles=obstacles,
-        extra={**{k: v for k, v in sections.items() if k not in
-                  {"scenario", "robot", "plant", "control", "planner", "follower"}},
-               **{k: tuple(v) for k, v in arrays.items() if k not in ("robots", "obstacles")}},
-    )
 
 
 def load(path: str | Path) -> Scenario:

@@ -106,50 +106,13 @@ def make_run_pki(names: Iterable[str], directory: str | Path | None = None) -> R
         d.mkdir(mode=0o700, parents=True, exist_ok=False)
     try:
         now = _dt.datetime.now(_dt.timezone.utc)
-        ca_key = ec.generate_private_key(ec.SECP256R1())
-        ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"formation-run-ca-{os.getpid()}")])
-        ca_ski = x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key())
-        ca_cert = (x509.CertificateBuilder()
-                   .subject_name(ca_name).issuer_name(ca_name)
-                   .public_key(ca_key.public_key())
-                   .serial_number(x509.random_serial_number())
-                   .not_valid_before(now - CLOCK_SKEW).not_valid_after(now + VALIDITY)
-                   .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-                   .add_extension(x509.KeyUsage(digital_signature=False, content_commitment=False,
-                                                key_encipherment=False, data_encipherment=False,
-                                                key_agreement=False, key_cert_sign=True,
-                                                crl_sign=True, encipher_only=False,
-                                                decipher_only=False), critical=True)
-                   .add_extension(ca_ski, critical=False)
-                   .sign(ca_key, hashes.SHA256()))
+        ca_key, ca_name, ca_ski, ca_cert = _make_ca(now)
         pem = serialization.Encoding.PEM
         ca_path = d / "ca.pem"
         _write_private(ca_path, ca_cert.public_bytes(pem))
         pki = RunPki(dir=d, ca=ca_path)
-        san = x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
-                                           x509.DNSName("localhost")])
-        aki = x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ca_ski)
         for cn in names:
-            key = ec.generate_private_key(ec.SECP256R1())
-            cert = (x509.CertificateBuilder()
-                    .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
-                    .issuer_name(ca_name)
-                    .public_key(key.public_key())
-                    .serial_number(x509.random_serial_number())
-                    .not_valid_before(now - CLOCK_SKEW).not_valid_after(now + VALIDITY)
-                    .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-                    .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False,
-                                                 key_encipherment=False, data_encipherment=False,
-                                                 key_agreement=False, key_cert_sign=False,
-                                                 crl_sign=False, encipher_only=False,
-                                                 decipher_only=False), critical=True)
-                    .add_extension(x509.ExtendedKeyUsage([EKU.SERVER_AUTH, EKU.CLIENT_AUTH]),
-                                   critical=False)
-                    .add_extension(san, critical=False)
-                    .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()),
-                                   critical=False)
-                    .add_extension(aki, critical=False)
-                    .sign(ca_key, hashes.SHA256()))
+            key, cert = _make_cert(cn, now, ca_key, ca_name, ca_ski)
             safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in cn)
             cert_path, key_path = d / f"{safe}.pem", d / f"{safe}.key"
             _write_private(cert_path, cert.public_bytes(pem))
@@ -160,6 +123,58 @@ def make_run_pki(names: Iterable[str], directory: str | Path | None = None) -> R
     except BaseException:
         shutil.rmtree(d, ignore_errors=True)
         raise
+
+
+def _make_ca(now):
+    """The run's CA: (key, name, subject key identifier, self-signed certificate)."""
+    x509, hashes, serialization, ec, EKU, NameOID = _crypto()
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"formation-run-ca-{os.getpid()}")])
+    ca_ski = x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key())
+    ca_cert = (x509.CertificateBuilder()
+               .subject_name(ca_name).issuer_name(ca_name)
+               .public_key(ca_key.public_key())
+               .serial_number(x509.random_serial_number())
+               .not_valid_before(now - CLOCK_SKEW).not_valid_after(now + VALIDITY)
+               .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+               .add_extension(x509.KeyUsage(digital_signature=False, content_commitment=False,
+                                            key_encipherment=False, data_encipherment=False,
+                                            key_agreement=False, key_cert_sign=True,
+                                            crl_sign=True, encipher_only=False,
+                                            decipher_only=False), critical=True)
+               .add_extension(ca_ski, critical=False)
+               .sign(ca_key, hashes.SHA256()))
+    return ca_key, ca_name, ca_ski, ca_cert
+
+
+def _make_cert(cn: str, now, ca_key, ca_name, ca_ski):
+    """(key, certificate) of identity ``cn``, signed by the run's CA: server and client
+    auth, for 127.0.0.1 / localhost."""
+    x509, hashes, serialization, ec, EKU, NameOID = _crypto()
+    san = x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
+                                       x509.DNSName("localhost")])
+    aki = x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ca_ski)
+    key = ec.generate_private_key(ec.SECP256R1())
+    cert = (x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
+            .issuer_name(ca_name)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - CLOCK_SKEW).not_valid_after(now + VALIDITY)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False,
+                                         key_encipherment=False, data_encipherment=False,
+                                         key_agreement=False, key_cert_sign=False,
+                                         crl_sign=False, encipher_only=False,
+                                         decipher_only=False), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([EKU.SERVER_AUTH, EKU.CLIENT_AUTH]),
+                           critical=False)
+            .add_extension(san, critical=False)
+            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()),
+                           critical=False)
+            .add_extension(aki, critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    return key, cert
 
 
 def identities(robot_ids: Iterable[int]) -> list[str]:

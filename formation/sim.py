@@ -71,6 +71,104 @@ class Result:
     slots: np.ndarray = None      # (T, N, 2) followers' commanded slots (NaN: leader, skipped)
 
 
+class _Team:
+    """The robots' side of one tick: each agent (chain order) hears its leader, steps or
+    misses the tick (``skip``), and gives its row of torques, reference and surfaces."""
+
+    def __init__(self, scn, ids: list, agents: dict, params, skip) -> None:
+        self.index = index = {rid: i for i, rid in enumerate(ids)}
+        order = [(index[r.id], r, index.get(r.leader)) for r in scn.chain_order()]
+        self.agents = agents
+        n = len(ids)
+        links, beliefs = _leader_links(scn, skip)
+        self.steps = [(i, agents[r.id], li, links.get(r.id), beliefs.get(r.id), r.id)
+                      for i, r, li in order]
+        self.skip = skip
+        self.last_out: list = [None] * n              # for skipped ticks: what stays applied
+        self.last_done = [False] * n
+        self.last_run = [0.0] * n                     # time of each robot's last executed tick
+        self.ran = [True] * n                         # executed this tick (published its pose)
+        self.params = params
+        self.wd_timeout = scn.plant["watchdog_timeout"]
+        self.wd_brake = scn.plant["watchdog_brake"]
+
+    def tick(self, k: int, t: float, states: list, obstacles, neighbours: list,
+             slot_rec: np.ndarray) -> tuple[list, bool]:
+        """Every robot's output row at tick k, and whether every robot is done."""
+        skip, ran, last_run, last_out, last_done = (self.skip, self.ran, self.last_run,
+                                                   self.last_out, self.last_done)
+        out = [None] * len(ran)
+        all_done = True
+        for i, agent, li, link, belief, rid in self.steps:
+            leader = states[li] if li is not None else None
+            if link is not None or belief is not None:
+                leader = _heard(k, t, leader, link, belief, ran[li])
+            if skip is not None and last_out[i] is not None and skip(k, rid):
+                ran[i] = False
+                out[i] = self.held(i, t, states[i])
+                all_done &= last_done[i]
+                continue
+            ran[i] = True
+            last_run[i] = t
+            fl = None
+            if agent.follower_slots and agent.role == "leader":   # the ones it hears from
+                fl = self.followers_heard(agent, t, states)
+            cmd = agent.step(t, states[i], leader, obstacles, neighbours[i], fl)
+            ref = cmd.ref
+            out[i] = (cmd.tau_right, cmd.tau_left, ref.x, ref.y, ref.theta, cmd.s1, cmd.s2)
+            all_done &= cmd.done
+            if agent.role == "follower":
+                slot_rec[k, i] = agent.planner.slot_xy
+            if skip is not None:
+                last_out[i], last_done[i] = out[i], cmd.done
+        return out, all_done
+
+    def held(self, i: int, t: float, state: State) -> tuple:
+        """Robot i missed the tick: its last torque stays applied until the axes' watchdog
+        expires, then they brake."""
+        if t - self.last_run[i] > self.wd_timeout:  # the axes' watchdog expired: they brake
+            om_r, om_l = wheel_speeds(state.v, state.w, self.params)
+            return (watchdog_brake(om_r, self.wd_brake), watchdog_brake(om_l, self.wd_brake),
+                    *self.last_out[i][2:])
+        return self.last_out[i]          # missed tick: the torque stays applied
+
+    def followers_heard(self, agent, t: float, states: list) -> dict:
+        """A leader's followers it heard from lately (and whose agents did not halt)."""
+        index, last_run, agents = self.index, self.last_run, self.agents
+        return {f: states[index[f]] for f in agent.follower_slots
+                if t - last_run[index[f]] <= HEARD_WITHIN and agents[f].halted is None}
+
+
+def _leader_links(scn, skip) -> tuple[dict, dict]:
+    """Every follower hears its leader's pose through an impaired link (ideal by default):
+    follower id -> Link (not ideal), and -> LeaderEstimate (not ideal, or with ``skip``)."""
+    links, beliefs = {}, {}
+    for r in scn.robots:
+        if r.role == "follower":
+            spec = LinkSpec.from_scenario(scn, r.id)
+            if not spec.ideal:
+                links[r.id] = Link(spec, seed=link_seed(scn, r.id))
+            if not spec.ideal or skip is not None:
+                beliefs[r.id] = LeaderEstimate(scn.follower["staleness_limit"],
+                                               scn.follower["prediction"],
+                                               PoseLimits.for_robot(scn, r.leader))
+    return links, beliefs
+
+
+def _heard(k: int, t: float, leader: State, link, belief, published: bool):
+    """What a follower knows of its leader at t: the leader's pose (if it published one this
+    tick) through the link into the estimate, the estimate predicted to t."""
+    if link is not None:
+        if published:
+            link.push(t, (k, t, leader))
+        for seq, stamp, sample in link.pop_ready(t):
+            belief.receive(seq, stamp, sample)
+        return belief.estimate(t)
+    if published:
+        belief.receive(k, t, leader)
+    return belief.estimate(t)
+
+
 def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
         configure=None) -> Result:
     rate = scn.control["rate_hz"]
@@ -78,8 +176,6 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
     duration = scn.duration if max_time is None else min(max_time, scn.duration)
     n_ticks = int(round(duration * rate)) + 1
     ids = [r.id for r in scn.robots]
-    index = {rid: i for i, rid in enumerate(ids)}
-    order = [(index[r.id], r, index.get(r.leader)) for r in scn.chain_order()]
     agents = {r.id: Agent.from_scenario(scn, r.id) for r in scn.robots}
     if configure is not None:
         for agent in agents.values():
@@ -91,25 +187,7 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
     slot_rec = np.full((n_ticks, n, 2), np.nan)   # followers' commanded (contracted) slots
     state_rec = np.zeros((n_ticks, n, len(STATE_FIELDS)))
     reach = near_range(scn)
-    # every follower hears its leader's pose through an impaired link (ideal by default)
-    links, beliefs = {}, {}
-    for r in scn.robots:
-        if r.role == "follower":
-            spec = LinkSpec.from_scenario(scn, r.id)
-            if not spec.ideal:
-                links[r.id] = Link(spec, seed=link_seed(scn, r.id))
-            if not spec.ideal or skip is not None:
-                beliefs[r.id] = LeaderEstimate(scn.follower["staleness_limit"],
-                                               scn.follower["prediction"],
-                                               PoseLimits.for_robot(scn, r.leader))
-    steps = [(i, agents[r.id], li, links.get(r.id), beliefs.get(r.id), r.id) for i, r, li in order]
-    last_out: list = [None] * n                   # for skipped ticks: what stays applied
-    last_done = [False] * n
-    last_run = [0.0] * n                          # time of each robot's last executed tick
-    ran = [True] * n                              # executed this tick (published its pose)
-    params = plant.params
-    wd_timeout = scn.plant["watchdog_timeout"]
-    wd_brake = scn.plant["watchdog_brake"]
+    team = _Team(scn, ids, agents, plant.params, skip)
     end = EndRule(rate)
     t0 = time.perf_counter()
     last_print = t0
@@ -121,44 +199,7 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
         rows = s.tolist()
         states = list(map(State._make, rows))
         neighbours = _neighbours(s[:, :2], [r[:2] for r in rows], reach)
-        out = [None] * n
-        all_done = True
-        for i, agent, li, link, belief, rid in steps:
-            leader = states[li] if li is not None else None
-            if link is not None:
-                if ran[li]:
-                    link.push(t, (k, t, leader))
-                for seq, stamp, sample in link.pop_ready(t):
-                    belief.receive(seq, stamp, sample)
-                leader = belief.estimate(t)
-            elif belief is not None:
-                if ran[li]:
-                    belief.receive(k, t, leader)
-                leader = belief.estimate(t)
-            if skip is not None and last_out[i] is not None and skip(k, rid):
-                ran[i] = False
-                if t - last_run[i] > wd_timeout:  # the axes' watchdog expired: they brake
-                    om_r, om_l = wheel_speeds(states[i].v, states[i].w, params)
-                    out[i] = (watchdog_brake(om_r, wd_brake), watchdog_brake(om_l, wd_brake),
-                              *last_out[i][2:])
-                else:
-                    out[i] = last_out[i]          # missed tick: the torque stays applied
-                all_done &= last_done[i]
-                continue
-            ran[i] = True
-            last_run[i] = t
-            fl = None
-            if agent.follower_slots and agent.role == "leader":   # the ones it hears from
-                fl = {f: states[index[f]] for f in agent.follower_slots
-                      if t - last_run[index[f]] <= HEARD_WITHIN and agents[f].halted is None}
-            cmd = agent.step(t, states[i], leader, obstacles, neighbours[i], fl)
-            ref = cmd.ref
-            out[i] = (cmd.tau_right, cmd.tau_left, ref.x, ref.y, ref.theta, cmd.s1, cmd.s2)
-            all_done &= cmd.done
-            if agent.role == "follower":
-                slot_rec[k, i] = agent.planner.slot_xy
-            if skip is not None:
-                last_out[i], last_done[i] = out[i], cmd.done
+        out, all_done = team.tick(k, t, states, obstacles, neighbours, slot_rec)
         cmd_rec[k] = out
         state_rec[k] = s
         if end.update(k, all_done):
@@ -174,7 +215,13 @@ def run(scn, progress: bool = False, max_time: float | None = None, skip=None,
     wall = time.perf_counter() - t0
     if progress:
         print("\r" + " " * 40 + "\r", end="", file=sys.stderr, flush=True)
-    ticks = k + 1
+    return _result(k + 1, dt, ids, agents, cmd_rec, state_rec, slot_rec, wall)
+
+
+def _result(ticks: int, dt: float, ids: list, agents: dict, cmd_rec, state_rec, slot_rec,
+            wall: float) -> Result:
+    """The run's first ``ticks`` rows as trajectory columns, with the agents' halts and
+    resumes."""
     times = np.arange(ticks) * dt
     fields = {c: cmd_rec[:ticks, :, j] for j, c in enumerate(CMD_FIELDS)}
     fields.update({c: state_rec[:ticks, :, j] for j, c in enumerate(STATE_FIELDS)})

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.runtime import atomic_write_bytes
+from formation.runtime import atomic_write_bytes
 
 NAME = "plant-checkpoint.json"
 VERSION = 1

@@ -8,6 +8,8 @@ each layer may import only the layers below it:
        |
     agents, plant    the two processes (neither imports the other)
        |
+    runtime          formation.runtime: what both processes share (options, buses, Zenoh
+       |             sessions, stop flag, atomic writes)
     library          formation: core, scenario, sim, metrics, figures, records, program
        |
     protocol         bytes on the wire and the shared exceptions: imports nothing of ours
@@ -27,18 +29,19 @@ PACKAGES = ("formation", "agents", "plant", "protocol")
 # formation's modules at the top: the CLI, the launcher, and every module with a subcommand
 LAUNCHER = ("formation.cli", "formation.launch", "formation.sweep", "formation.campaign",
             "formation.animate", "formation.rebuild", "formation.worlds")
+# what the two processes share, between them and the library
+RUNTIME = ("formation.runtime",)
 ALLOWED = {                             # layer -> the layers it may import (besides itself)
     "protocol": set(),
     "library": {"protocol"},
-    "agents": {"library", "protocol"},
-    "plant": {"library", "protocol"},
-    "launcher": {"library", "protocol", "agents", "plant"},
+    "runtime": {"library", "protocol"},
+    "agents": {"runtime", "library", "protocol"},
+    "plant": {"runtime", "library", "protocol"},
+    "launcher": {"runtime", "library", "protocol", "agents", "plant"},
 }
-# The one import against the layering still there: agents/runtime.py (options, buses,
-# Zenoh sessions, stop flag, atomic writes) is shared by both processes and belongs in a
-# runtime layer of its own; it moves there in a change of its own (it is being edited for
-# the scale work).  This list may only shrink: an entry no longer needed fails the test.
-KNOWN = {("plant.checkpoint", "agents.runtime"), ("plant.process", "agents.runtime")}
+# Imports against the layering still there.  This list may only shrink: an entry no
+# longer needed fails the test.
+KNOWN: set[tuple[str, str]] = set()
 
 
 def modules() -> dict[str, Path]:
@@ -53,6 +56,8 @@ def modules() -> dict[str, Path]:
 def layer(mod: str) -> str:
     top = mod.split(".")[0]
     if top == "formation":
+        if mod in RUNTIME:
+            return "runtime"
         return "launcher" if any(mod == m or mod.startswith(m + ".") for m in LAUNCHER) else "library"
     return top
 

@@ -10,7 +10,7 @@ class CanLog:
     def __init__(self, scn, interface: str, out: Path, prefix: str = ""):
         import can
 
-        from agents.runtime import open_can
+        from formation.runtime import open_can
         self.items = []
         for r in scn.robots:
             bus = open_can(interface, r.id, prefix)

@@ -77,7 +77,7 @@ class _Launch:
 
     def __init__(self, scenario: str, scn, out: Path, *, speed, router, can_interface, figures,
                  quiet, extra_robot_args, realtime, on_exit, respawn, respawn_delay, secure, live):
-        from agents.runtime import team_name
+        from formation.runtime import team_name
         self.scenario, self.scn, self.out, self.speed = scenario, scn, out, speed
         self.router, self.can_interface, self.figures, self.quiet = router, can_interface, figures, quiet
         self.extra_robot_args, self.realtime, self.on_exit = extra_robot_args, realtime, on_exit
@@ -109,7 +109,7 @@ class _Launch:
 
     # --- helpers ------------------------------------------------------------------------------
     def write_processes(self) -> None:
-        from agents.runtime import can_channel
+        from formation.runtime import can_channel
         pki = self.pki
         (self.out / "processes.json").write_text(json.dumps(
             {"scenario": self.scn.name, "team": self.team, "epoch": self.epoch,

@@ -58,7 +58,7 @@ def save_truth(scn, out: Path, samples) -> Path | None:
     if not rows:
         return None
     tt = np.array(sorted(rows))
-    from agents.runtime import atomic_save_npz
+    from formation.runtime import atomic_save_npz
     p = out / TRUTH_FILE
     atomic_save_npz(p, t=tt, ids=np.asarray(ids), state=np.stack([rows[t] for t in tt]))
     return p
