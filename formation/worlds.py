@@ -106,6 +106,55 @@ def _discs(rng, n: int, length: float, half_width: float, gap: float, clear: flo
     return out
 
 
+def _movers(rng, length: float, robots: list[dict]) -> list[dict]:
+    """2-4 discs crossing the start-goal line (local frame, along x) at 0.1-0.35 m/s about
+    when the leader is there, none within 4 m of the goal or of a robot's start early on."""
+    out: list[dict] = []
+    for _ in range(int(rng.integers(2, 5))):
+        for _try in range(1000):
+            speed = rng.uniform(0.1, 0.35)
+            s = rng.uniform(6.0, length - 6.0)           # where it crosses the line
+            tc = s / 0.45 + rng.uniform(-8.0, 8.0)       # about when the leader is there
+            ang = math.pi / 2 + rng.uniform(-math.pi / 4, math.pi / 4)
+            ang *= 1 if rng.random() < 0.5 else -1
+            vx, vy = speed * math.cos(ang), speed * math.sin(ang)
+            r = rng.uniform(0.3, 0.8)
+            x0, y0 = s - vx * tc, -vy * tc
+            ts = np.linspace(0.0, 400.0, 4001)
+            px, py = x0 + vx * ts, y0 + vy * ts
+            if np.min(np.hypot(px - length, py)) - r < 4.0:
+                continue
+            early = ts <= 15.0
+            if any(np.min(np.hypot(px[early] - rs["start"][0], py[early] - rs["start"][1])) - r < 4.0
+                   for rs in robots):
+                continue
+            out.append({"center": [x0, y0], "radius": r, "velocity": [vx, vy]})
+            break
+    return out
+
+
+def _turn(robots: list[dict], obstacles: list[dict], heading: float, turn: float,
+          length: float) -> None:
+    """The team turned to the leader's first heading, then the world turned as a whole
+    (the goal at ``length`` along the local x axis); coordinates rounded to 1e-6."""
+    spin = _rot(heading)
+    for r in robots:
+        x, y = spin(r["start"][0], r["start"][1])
+        r["start"] = [x, y, heading]
+    to = _rot(turn)
+    for r in robots:
+        x, y = to(r["start"][0], r["start"][1])
+        r["start"] = [round(x, 6), round(y, 6), round(math.remainder(r["start"][2] + turn, 2 * math.pi), 6)]
+    gx, gy = to(length, 0.0)
+    robots[0]["goal"] = [round(gx, 6), round(gy, 6)]
+    for o in obstacles:
+        x, y = to(*o["center"])
+        o["center"] = [round(x, 6), round(y, 6)]
+        o["radius"] = round(o["radius"], 6)
+        if "velocity" in o:
+            o["velocity"] = [round(v, 6) for v in to(*o["velocity"])]
+
+
 def world(family: str, seed: int) -> Scenario:
     """The world ``family``-``seed`` (see the module docstring for the rules)."""
     if family not in FAMILIES:
@@ -136,26 +185,7 @@ def world(family: str, seed: int) -> Scenario:
         for c in ((21.0, 14.0), (12.0, 12.0), (14.0, 21.0)):
             x, y = back(c[0] - 5.0, c[1] - 5.0)
             obstacles.append({"center": [x, y], "radius": 1.0})
-        for _ in range(int(rng.integers(2, 5))):
-            for _try in range(1000):
-                speed = rng.uniform(0.1, 0.35)
-                s = rng.uniform(6.0, length - 6.0)           # where it crosses the line
-                tc = s / 0.45 + rng.uniform(-8.0, 8.0)       # about when the leader is there
-                ang = math.pi / 2 + rng.uniform(-math.pi / 4, math.pi / 4)
-                ang *= 1 if rng.random() < 0.5 else -1
-                vx, vy = speed * math.cos(ang), speed * math.sin(ang)
-                r = rng.uniform(0.3, 0.8)
-                x0, y0 = s - vx * tc, -vy * tc
-                ts = np.linspace(0.0, 400.0, 4001)
-                px, py = x0 + vx * ts, y0 + vy * ts
-                if np.min(np.hypot(px - length, py)) - r < 4.0:
-                    continue
-                early = ts <= 15.0
-                if any(np.min(np.hypot(px[early] - rs["start"][0], py[early] - rs["start"][1])) - r < 4.0
-                       for rs in robots):
-                    continue
-                obstacles.append({"center": [x0, y0], "radius": r, "velocity": [vx, vy]})
-                break
+        obstacles += _movers(rng, length, robots)
     elif family == "team":
         n = int(rng.integers(5, 8))
         robots = _team("v" if rng.random() < 0.5 else "files", n, rng.uniform(1.2, 1.8))
@@ -167,23 +197,7 @@ def world(family: str, seed: int) -> Scenario:
         robots = _team("v", 1 + 2 * depth, 1.5)
         length = rng.uniform(30.0, 50.0)
         heading = rng.uniform(-math.pi / 3, math.pi / 3)
-    # the team turned to the leader's first heading, then the world turned as a whole
-    spin = _rot(heading)
-    for r in robots:
-        x, y = spin(r["start"][0], r["start"][1])
-        r["start"] = [x, y, heading]
-    to = _rot(turn)
-    for r in robots:
-        x, y = to(r["start"][0], r["start"][1])
-        r["start"] = [round(x, 6), round(y, 6), round(math.remainder(r["start"][2] + turn, 2 * math.pi), 6)]
-    gx, gy = to(length, 0.0)
-    robots[0]["goal"] = [round(gx, 6), round(gy, 6)]
-    for o in obstacles:
-        x, y = to(*o["center"])
-        o["center"] = [round(x, 6), round(y, 6)]
-        o["radius"] = round(o["radius"], 6)
-        if "velocity" in o:
-            o["velocity"] = [round(v, 6) for v in to(*o["velocity"])]
+    _turn(robots, obstacles, heading, turn, length)
     duration = round(3.0 * length / 0.5 + 20.0, 1)
     data = {"scenario": {"name": f"{family}-{seed}", "duration": duration, "seed": int(seed)},
             "robots": robots, "obstacles": obstacles}

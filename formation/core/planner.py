@@ -135,14 +135,10 @@ class LeaderPlanner:
         self.w = min(c["max_turn_rate"], max(-c["max_turn_rate"], float(own.w)))
         self.stalled_time = 0.0
 
-    def field(self, obstacles) -> tuple[float, float]:
-        """Desired Cartesian velocity u (m/s) at the reference position (eq. 9 + vortex).
-
-        ``obstacles``: a ``World.at(t)`` tuple or its ``obstacle_rows``.  On the
-        guide (mode "guide") the attraction is toward the carrot down the guide and only
-        the moving obstacles repel (step's barrier filter keeps off the static ones)."""
-        c = self.cfg
-        guided = self.mode == "guide"
+    def _attraction(self, guided: bool):
+        """(f_x, f_y, e_x, e_y, distance) of the attraction (eq. 9): toward the goal, or
+        on the guide toward its carrot; paraboloid within 1 m of it, conic beyond."""
+        k = self.cfg["k_att"]
         gx, gy = self.gx, self.gy
         if guided:
             gx, gy = self.guide.carrot(self.x, self.y, LOOK_AHEAD)
@@ -151,9 +147,18 @@ class LeaderPlanner:
         if guided and math.hypot(self.gx - self.x, self.gy - self.y) > 1.0:
             dist = max(dist, 1.0 + 1e-9)          # conic toward the carrot: full speed
         if dist <= 1.0:
-            fx, fy = c["k_att"] * ex, c["k_att"] * ey
-        else:
-            fx, fy = c["k_att"] * ex / dist, c["k_att"] * ey / dist
+            return k * ex, k * ey, ex, ey, dist
+        return k * ex / dist, k * ey / dist, ex, ey, dist
+
+    def field(self, obstacles) -> tuple[float, float]:
+        """Desired Cartesian velocity u (m/s) at the reference position (eq. 9 + vortex).
+
+        ``obstacles``: a ``World.at(t)`` tuple or its ``obstacle_rows``.  On the
+        guide (mode "guide") the attraction is toward the carrot down the guide and only
+        the moving obstacles repel (step's barrier filter keeps off the static ones)."""
+        c = self.cfg
+        guided = self.mode == "guide"
+        fx, fy, ex, ey, dist = self._attraction(guided)
         rho0 = c["influence"]
         rx = ry = 0.0            # sum of repulsive (radial) forces
         side = 0.0               # which side of the goal line the active obstacles lie on

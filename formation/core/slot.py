@@ -47,9 +47,9 @@ the commanded (blended) slot, ``nominal_xy`` the eq.-(22) one.
 from __future__ import annotations
 
 import math
-from collections import deque
 
 from .angles import wrap
+from .trail import TRAIL_POINTS, TRAIL_STEP, Trail, segment_gap  # noqa: F401  (slot.Trail etc.)
 from .world import obstacle_rows
 
 GAMMA = 1.5             # 1/s, barrier rate
@@ -61,8 +61,6 @@ CONTRACT_RATE = 1.0     # 1/s: the blend toward the column reaches it in 1 s
 EXPAND_RATE = 0.25      # 1/s: and leaves it in 4 s once the slot is safe
 CONTRACT_AHEAD = 2.0    # s: slots are checked at the leader's pose now and this far ahead
 COLUMN_SPACING = 1.1    # m between robots in the column (2 bodies + margin + 0.4)
-TRAIL_STEP = 0.05       # m between stored trail points
-TRAIL_POINTS = 800      # 40 m of trail
 REST = 0.02             # m/s and rad/s below which the leader counts as at rest
 ALIGN_RADIUS = 0.05     # m: a reference this near its slot, the leader at rest, aligns
 
@@ -100,59 +98,6 @@ def column_distances(scn) -> dict[int, float]:
         placed[rid] = k
     return {r.id: COLUMN_SPACING * (placed[r.id] - placed[r.leader])
             for r in scn.robots if r.role == "follower" and r.leader in by_id}
-
-
-class Trail:
-    """Where a robot has been (newest last, TRAIL_STEP apart, TRAIL_POINTS kept)."""
-
-    def __init__(self):
-        self.pts: deque = deque(maxlen=TRAIL_POINTS)
-
-    def add(self, x: float, y: float) -> None:
-        pts = self.pts
-        if not pts or math.hypot(x - pts[-1][0], y - pts[-1][1]) >= TRAIL_STEP:
-            pts.append((x, y))
-
-    def distance_to(self, x: float, y: float, theta: float, d0: float, d1: float,
-                    px: float, py: float) -> float:
-        """Distance from (px, py) to the trail behind (x, y) between ``d0`` and ``d1``
-        metres back along it (straight back along ``theta`` beyond the stored trail)."""
-        ax, ay, _ = self.point(x, y, theta, d0)
-        best = math.hypot(px - ax, py - ay)
-        done = d0
-        step = 0.25
-        while done < d1:                       # a polyline through points step apart
-            done = min(d1, done + step)
-            bx, by, _ = self.point(x, y, theta, done)
-            best = min(best, segment_gap(ax, ay, bx, by, px, py))
-            ax, ay = bx, by
-        return best
-
-    def point(self, x: float, y: float, theta: float, dist: float) -> tuple[float, float, float]:
-        """The point ``dist`` behind (x, y) along the trail, and the trail's heading there
-        (straight back along ``theta`` beyond the stored trail)."""
-        px, py = x, y
-        left = dist
-        heading = theta
-        for qx, qy in reversed(self.pts):
-            seg = math.hypot(px - qx, py - qy)
-            if seg < 1e-9:
-                continue
-            heading = math.atan2(py - qy, px - qx)
-            if seg >= left:
-                f = left / seg
-                return px + f * (qx - px), py + f * (qy - py), heading
-            left -= seg
-            px, py = qx, qy
-        return px - left * math.cos(heading), py - left * math.sin(heading), heading
-
-
-def segment_gap(ax, ay, bx, by, cx, cy) -> float:
-    """Distance from the segment a-b to the point c."""
-    dx, dy = bx - ax, by - ay
-    L2 = dx * dx + dy * dy
-    u = 0.0 if L2 < 1e-12 else min(1.0, max(0.0, ((cx - ax) * dx + (cy - ay) * dy) / L2))
-    return math.hypot(ax + u * dx - cx, ay + u * dy - cy)
 
 
 def slot_point(xl, yl, thl, separation, bearing, d=0.0):
