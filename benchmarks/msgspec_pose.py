@@ -27,7 +27,7 @@ def main() -> int:
     def bounded(lim: float):
         return Annotated[float, msgspec.Meta(ge=-lim, le=lim)]
 
-    modes = tuple(sorted(pm._MODE_SET))
+    modes = tuple(sorted(pm.MODES))
 
     class MPose(msgspec.Struct, forbid_unknown_fields=True):
         v: Literal[pm.SCHEMA_VERSION]
