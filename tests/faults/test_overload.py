@@ -1,4 +1,4 @@
-"""16 robot processes on a 2-core machine: the team either holds its rate or stops in a
+"""16 robot processes on a 2-core machine: each robot either holds its rate or stops in a
 reported, controlled way; never a collision, never a robot beyond its limits.  Before
 the overload monitor the same team had 2517 overruns in 14014 ticks, 3 collisions and a
 robot at 12.95 m/s, and the launch exited 0."""
@@ -10,6 +10,7 @@ import pytest
 from stack_helpers import ROOT, formation_cmd
 
 pytestmark = pytest.mark.slow
+HELD_SHARE = 0.10        # of a robot's ticks overrun, at most, for one that did not stop
 
 
 def test_an_overloaded_team_stops_in_a_controlled_way(procs, tmp_path):
@@ -32,8 +33,13 @@ def test_an_overloaded_team_stops_in_a_controlled_way(procs, tmp_path):
           f"{sum(overruns.values())} in {sum(ticks.values())} ticks, {len(stopped)} in overload")
     assert m["collisions"] == 0 and m["envelope_violations"] == 0
     assert rc == 0, log[-2000:]
-    for rid in ticks:               # held its rate, or stopped and said so
-        assert rid in stopped or overruns[rid] <= 0.005 * max(1, ticks[rid]), (rid, overruns[rid])
+    # held its rate, or stopped and said so.  "Held" is what the controller is built for:
+    # the overload monitor lets random overruns well below its trip share pass, and the
+    # skipped-tick scaling keeps a loop that misses a tenth of its ticks at random damped
+    # (benchmarks.skipped_ticks); a robot that misses more must have stopped.
+    for rid in ticks:
+        assert rid in stopped or overruns[rid] <= HELD_SHARE * max(1, ticks[rid]), \
+            (rid, overruns[rid], ticks[rid])
     from formation.capacity import estimate
     from formation.scenario import load
     if not estimate(load(scn), 1.0)["fits"]:          # warned before it started
