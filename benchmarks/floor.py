@@ -46,26 +46,36 @@ POSE = struct.Struct("<7d")          # stamp, x, y, theta, v, w, seq: 56 bytes
 RING = 64
 
 
-def thread_cpu(pid: int | str = "self") -> dict[str, float]:
-    """CPU seconds (utime + stime) per thread of ``pid``, summed by thread name (trailing
-    digits and '-' dropped: ``rx-0``, ``rx-1`` -> ``rx``); the main thread is ``main``."""
-    out: dict[str, float] = {}
-    base = f"/proc/{pid}/task"
+def threads(pid: int | None = None) -> dict[int, tuple[str, float]]:
+    """CPU seconds per thread of ``pid`` (default: this process): {tid: (name, seconds)};
+    the main thread (a robot's control loop) is ``main``.  In a robot process the others
+    are Zenoh's: its Rust runtime (``rx-*``, ``tx-*``, ``acc-*``, ``net-*``, ``app-*``;
+    trailing numbers dropped) and the thread that runs the Python subscriber callbacks
+    (named ``python`` like the process; any other Python thread is named so too)."""
+    pid = os.getpid() if pid is None else pid
+    out: dict[int, tuple[str, float]] = {}
     try:
-        tids = os.listdir(base)
-        main_tid = str(os.getpid()) if pid == "self" else str(pid)
+        tids = os.listdir(f"/proc/{pid}/task")
     except OSError:
         return out
     for tid in tids:
         try:
-            with open(f"{base}/{tid}/stat") as f:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
                 head, rest = f.read().rsplit(")", 1)
-            name = "main" if tid == main_tid else head.split("(", 1)[1]
+            name = "main" if int(tid) == pid else head.split("(", 1)[1]
             name = name.rstrip("0123456789").rstrip("-") or name
             fields = rest.split()
-            out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / CLK_TCK
+            out[int(tid)] = (name, (int(fields[11]) + int(fields[12])) / CLK_TCK)
         except (OSError, IndexError, ValueError):
             continue
+    return out
+
+
+def thread_cpu() -> dict[str, float]:
+    """CPU seconds of this process per thread name (:func:`threads` summed by name)."""
+    out: dict[str, float] = {}
+    for name, sec in threads().values():
+        out[name] = out.get(name, 0.0) + sec
     return out
 
 

@@ -50,6 +50,7 @@ import threading
 import time
 from pathlib import Path
 
+from benchmarks.floor import threads as _thread_cpu
 from benchmarks.pose_age import stack_ages
 from formation.generate import to_toml, v_formation
 
@@ -66,30 +67,6 @@ def _cpu_seconds(pid: int) -> float | None:
         return (int(rest[11]) + int(rest[12])) / CLK_TCK      # utime, stime (fields 14, 15)
     except (OSError, IndexError, ValueError):
         return None
-
-
-def _thread_cpu(pid: int) -> dict[int, tuple[str, float]]:
-    """CPU seconds per thread of ``pid``: {tid: (name, seconds)}; the main thread (the
-    robot's control loop) is ``main``.  In a robot process the others are Zenoh's: its
-    Rust runtime (``rx-*``, ``tx-*``, ``acc-*``, ``net-*``, ``app-*``; trailing numbers
-    dropped) and the thread that runs the Python subscriber callbacks (named ``python``
-    like the process; any other Python thread is named so too)."""
-    out: dict[int, tuple[str, float]] = {}
-    try:
-        tids = os.listdir(f"/proc/{pid}/task")
-    except OSError:
-        return out
-    for tid in tids:
-        try:
-            with open(f"/proc/{pid}/task/{tid}/stat") as f:
-                head, rest = f.read().rsplit(")", 1)
-            name = "main" if int(tid) == pid else head.split("(", 1)[1]
-            name = name.rstrip("0123456789").rstrip("-") or name
-            fields = rest.split()
-            out[int(tid)] = (name, (int(fields[11]) + int(fields[12])) / CLK_TCK)
-        except (OSError, IndexError, ValueError):
-            continue
-    return out
 
 
 def _by_name(first: dict, last: dict, seconds: float) -> dict[str, float]:
