@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from .envelope import MARGIN as ENVELOPE_MARGIN, Envelope, role_limits
+from .envelope import Envelope, role_limits
 from .guide import NavigationField
 from .hold_guard import HoldGuard
 from .kanayama import kanayama, tracking_error
@@ -123,8 +123,7 @@ class Agent:
         self.envelope = Envelope(*limits)
         guard = None
         if hold is not None:        # the axes hold a command up to their watchdog timeout
-            guard = HoldGuard(params, limits[0] * (1.0 + ENVELOPE_MARGIN),
-                              limits[1] * (1.0 + ENVELOPE_MARGIN), hold + self.T)
+            guard = HoldGuard(params, self.envelope.v_lim, self.envelope.w_lim, hold + self.T)
         self.smc = SlidingModeController(params, control["beta"], control["k_v"],
                                          control["k_w"], control["epsilon"],
                                          control["switching"], control["anti_windup"],
