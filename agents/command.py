@@ -6,7 +6,7 @@ and the next tick sends again.
 from __future__ import annotations
 
 from protocol import can_codec as cc
-from protocol.bus import send_burst
+from protocol.bus import send_burst, send_raw
 
 
 class CommandOutput:
@@ -17,6 +17,7 @@ class CommandOutput:
         self.clock = clock
         self.counters = counters
         self.torque_sent = float("nan")   # clock time of the newest torque burst
+        self._torque = cc.TorqueFrames(self.right, self.left)     # the nodes checked once
 
     def send(self, msg) -> None:
         self.send_many((msg,))
@@ -29,9 +30,14 @@ class CommandOutput:
             self.counters["can_errors"] += 1
 
     def torque(self, tau_right: float, tau_left: float) -> None:
-        """Set_Input_Torque to both axes, as one burst (one datagram on the fallback bus)."""
-        self.send_many((cc.set_input_torque(self.right, cc.wheel_to_axis("right", tau_right)),
-                        cc.set_input_torque(self.left, cc.wheel_to_axis("left", tau_left))))
+        """Set_Input_Torque to both axes, as one burst (one datagram on the fallback bus),
+        as raw frames (the bytes of cc.set_input_torque; a non-finite torque raises as there)."""
+        frames = self._torque.frames(cc.RIGHT_SIGN * tau_right, cc.LEFT_SIGN * tau_left)
+        try:
+            send_raw(self.bus, frames)
+            self.counters["can_tx"] += 2
+        except Exception:
+            self.counters["can_errors"] += 1
         self.torque_sent = self.clock.now()
 
     def idle(self) -> None:

@@ -12,6 +12,7 @@ tick must not call the feedback silent before the plant's frames had a tick to c
 from __future__ import annotations
 
 from protocol import can_codec as cc
+from protocol.bus import raw_receiver
 from protocol.e2e import E2EReceiver, E2EStatus
 from protocol.errors import ProtocolError
 
@@ -46,20 +47,22 @@ class Feedback:
         self.ticks_without_fix = 0
 
     def drain(self, now: float) -> None:
-        """Every frame waiting on the bus, at clock time ``now``."""
-        bus = self.bus
+        """Every frame waiting on the bus, at clock time ``now`` (raw frames: no can.Message)."""
+        recv = raw_receiver(self.bus)
+        counters, pose_id = self.counters, self.pose_id
         while True:
-            msg = bus.recv(0.0)
-            if msg is None:
+            frame = recv()
+            if frame is None:
                 return
-            self.counters["can_rx"] += 1
+            counters["can_rx"] += 1
+            can_id, dlc, data = frame
             try:
-                if msg.arbitration_id == self.pose_id:
-                    self._fix(msg, now)
+                if cc.raw_id(can_id) == pose_id:
+                    self._fix(frame, now)
                     continue
-                name, node, sig = cc.decode(msg)
+                name, node, sig = cc.decode_raw(can_id, dlc, data)
             except ProtocolError as e:
-                self.counters["can_errors"] += 1
+                counters["can_errors"] += 1
                 self.rejects.reject("can", e.kind, str(e))
                 continue
             if node not in self.nodes:
@@ -72,8 +75,8 @@ class Feedback:
                 self.hb[node] = (err, state, now)
                 self.axis_ok[node] = err == 0 and state == cc.AXIS_STATE_CLOSED_LOOP_CONTROL
 
-    def _fix(self, msg, now: float) -> None:
-        status, _, _, sig = cc.decode_e2e(msg, self.pose_rx, now)
+    def _fix(self, frame, now: float) -> None:
+        status, _, _, sig = cc.decode_e2e_raw(*frame, self.pose_rx, now)
         self.can_rx_t = now
         pend = self.pending
         if status is E2EStatus.OK:

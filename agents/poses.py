@@ -24,6 +24,8 @@ from formation.core.planner import HEARD_WITHIN
 from protocol import keys
 from protocol.errors import ProtocolError
 from protocol.messages import Pose
+from protocol.payload import (MAX_POS, MAX_ROBOT_ID, MAX_SEQ, MAX_THETA, MAX_TIME, MAX_V,
+                              MAX_W, MODES)
 from protocol.rejects import decode_or_reject
 
 # a neighbour heard only on the near keys whose pose is this old and whose predicted place
@@ -39,6 +41,31 @@ try:
     _REMOTE = _Locality.REMOTE
 except ImportError:                       # pragma: no cover
     _REMOTE = None
+
+
+_MODES = frozenset(MODES)
+_new = object.__new__
+
+
+def own_pose(rid: int, seq: int, stamp: float, own: State, mode: str) -> Pose:
+    """``Pose(rid, seq, stamp, own..., mode)`` of our own tick: the values the robot built
+    from its checked state pass the constructor's limits in one chain of comparisons (NaN
+    fails them) and are not validated field by field again; anything else goes through the
+    constructor, which raises what it would."""
+    x, y, th, v, w = own.x, own.y, own.theta, own.v, own.w
+    if (isinstance(x, float) and isinstance(y, float) and isinstance(th, float)
+            and isinstance(v, float) and isinstance(w, float)):
+        x, y, th, v, w = float(x), float(y), float(th), float(v), float(w)
+        if (type(rid) is int and 0 <= rid <= MAX_ROBOT_ID and type(seq) is int and 0 <= seq <= MAX_SEQ
+                and type(stamp) is float and 0.0 <= stamp <= MAX_TIME
+                and -MAX_POS <= x <= MAX_POS and -MAX_POS <= y <= MAX_POS
+                and -MAX_THETA <= th <= MAX_THETA and -MAX_V <= v <= MAX_V
+                and -MAX_W <= w <= MAX_W and type(mode) is str and mode in _MODES):
+            p = _new(Pose)
+            p.__dict__.update(robot_id=rid, seq=seq, stamp=stamp, x=x, y=y, theta=th, v=v, w=w,
+                              mode=mode)
+            return p
+    return Pose(rid, seq, stamp, x, y, th, v, w, mode)
 
 
 def pose_on_key(key, payload) -> Pose:
@@ -210,8 +237,7 @@ class PoseExchange:
         if self.recording:
             self.pose_puts.append((self.seq, self.clock.now()))
         try:
-            payload = Pose(self.rid, self.seq, now, own.x, own.y, own.theta,
-                           own.v, own.w, mode).encode()
+            payload = own_pose(self.rid, self.seq, now, own, mode).encode()
             self.pub_pose.put(payload)
         except Exception:
             self.counters["zenoh_errors"] += 1

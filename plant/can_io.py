@@ -7,7 +7,7 @@ for another robot's node is counted as foreign, a bad one rejected by kind.
 from __future__ import annotations
 
 from protocol import can_codec as cc
-from protocol.bus import send_burst
+from protocol.bus import raw_receiver, send_burst
 from protocol.e2e import counter_at
 from protocol.errors import ProtocolError
 
@@ -24,9 +24,14 @@ class CanIO:
             self.counters["can_errors"] += 1
 
     def handle(self, rid: int, msg, now: float) -> None:
+        """One can.Message from robot ``rid``'s channel (:meth:`handle_raw`)."""
+        self.handle_raw(rid, cc.raw_of(msg), now)
+
+    def handle_raw(self, rid: int, frame, now: float) -> None:
+        """One raw frame (can_id, dlc, data) from robot ``rid``'s channel."""
         self.counters["can_rx"] += 1
         try:
-            name, node, sig = cc.decode(msg)
+            name, node, sig = cc.decode_raw(*frame)
         except ProtocolError as e:
             self.counters["decode_errors"] += 1
             self.rejects.reject(f"can{rid}", e.kind, str(e))
@@ -53,11 +58,12 @@ class CanIO:
     def drain(self, fds, now: float) -> None:
         for fd in fds:
             rid, bus = self.fd_bus[fd]
+            recv = raw_receiver(bus)         # raw frames: no can.Message per frame
             while True:
-                msg = bus.recv(0.0)
-                if msg is None:
+                frame = recv()
+                if frame is None:
                     break
-                self.handle(rid, msg, now)
+                self.handle_raw(rid, frame, now)
 
     def send_sensors(self, tick: int) -> None:
         """Encoder estimates and localisation fixes of the clock-grid tick ``tick``.

@@ -36,9 +36,12 @@ import errno
 import logging
 import os
 import socket
+import struct
 import time
 
 import can
+
+from protocol.can_codec import message_of, raw_of
 
 try:                                   # python-can's SocketCAN module is Linux-only in places
     from can.interfaces.socketcan import SocketcanBus
@@ -108,6 +111,34 @@ class LinkSocketcanBus(SocketcanBus):
 
     link_down = 0
     _down_at: float | None = None      # time.time() of the report (frames are stamped so)
+    _frame = None                      # recv_raw's buffer: one struct canfd_frame
+
+    def _link_down(self, code: int) -> None:
+        self.link_down += 1
+        if self._down_at is None:
+            log.warning("CAN bus %s: link down (%s): no frames until it is back up",
+                        self.channel, os.strerror(code))
+        self._down_at = time.time()
+
+    def recv_raw(self):
+        """The next frame as (can_id, dlc, data), None if none waits (never blocks): one
+        ``recv_into`` of the raw socket, no can.Message.  While the link is reported down,
+        or with filters python-can applies itself, it is ``recv(0.0)``'s frame."""
+        if self._down_at is not None or (self._filters and not self._is_filtered):
+            msg = self.recv(0.0)
+            return None if msg is None else raw_of(msg)
+        if self._frame is None:
+            self._frame = bytearray(CANFD_MTU)
+        try:
+            n = self.socket.recv_into(self._frame, CANFD_MTU, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return None
+        except OSError as e:
+            if e.errno not in LINK_ERRNOS:
+                raise can.CanOperationError(f"Error receiving: {e.strerror}", e.errno) from e
+            self._link_down(e.errno)
+            return None
+        return parse_can_frame(bytes(self._frame[:n]))
 
     def _recv_internal(self, timeout):
         try:
@@ -115,17 +146,55 @@ class LinkSocketcanBus(SocketcanBus):
         except can.CanOperationError as e:
             if e.error_code not in LINK_ERRNOS:
                 raise
-            self.link_down += 1
-            if self._down_at is None:
-                log.warning("CAN bus %s: link down (%s): no frames until it is back up",
-                            self.channel, os.strerror(e.error_code))
-            self._down_at = time.time()
+            self._link_down(e.error_code)
             return None, self._is_filtered
         # frames queued before the link went down may still be read after the report
         if msg is not None and self._down_at is not None and msg.timestamp > self._down_at:
             self._down_at = None
             log.warning("CAN bus %s: frames again", self.channel)
         return msg, filtered
+
+
+CANFD_MTU = 72
+_CAN_FRAME = struct.Struct("=IBB1xB")          # can_id, len, flags, len8_dlc (linux/can.h)
+_FD_DLC = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
+
+def parse_can_frame(frame: bytes) -> tuple[int, int, bytes]:
+    """A ``struct can_frame`` / ``canfd_frame`` read from a raw socket -> (can_id, dlc, data),
+    as python-can's capture reads it (its data length rounding, len8_dlc of a classic frame)."""
+    can_id, n, _, len8_dlc = _CAN_FRAME.unpack_from(frame)
+    if n not in _FD_DLC:
+        n = min(i for i in _FD_DLC if i >= n)
+    dlc = n
+    if len(frame) != CANFD_MTU and n == 8 and 8 < len8_dlc <= 15:
+        dlc = len8_dlc
+    # the id bits python-can keeps (11 of a standard frame), the flags; a remote frame's
+    # data is empty (can.Message drops it)
+    can_id &= 0xFFFFFFFF if can_id & 0x80000000 else 0xE00007FF
+    return can_id, dlc, b"" if can_id & 0x40000000 else frame[8:8 + n]
+
+
+def raw_receiver(bus):
+    """``recv() -> (can_id, dlc, data) | None`` (never blocks) of any bus: its ``recv_raw``,
+    else its ``recv(0.0)`` as a raw frame."""
+    own = getattr(bus, "recv_raw", None)
+    if own is not None:
+        return own
+
+    def recv():
+        msg = bus.recv(0.0)
+        return None if msg is None else raw_of(msg)
+    return recv
+
+
+def send_raw(bus, frames, timeout: float | None = None) -> None:
+    """:func:`send_burst` of raw frames: the bus's ``send_raw_many``, else as can.Messages."""
+    many = getattr(bus, "send_raw_many", None)
+    if many is not None:
+        many(frames, timeout)
+        return
+    send_burst(bus, [message_of(*f) for f in frames], timeout)
 
 
 class _Quiet(logging.Filter):

@@ -89,6 +89,11 @@ Raises ``ProtocolError`` with ``kind`` one of ``unknown_id``, ``remote_frame``, 
 our frames and classifies it with an :class:`protocol.e2e.E2EReceiver` (signals is None unless
 the status is OK).
 
+Raw frames (the loops' path, no ``can.Message``): ``(can_id, dlc, data)``, can_id as in
+SocketCAN's ``struct can_frame`` (id | ``CAN_EFF_FLAG`` / ``CAN_RTR_FLAG`` / ``CAN_ERR_FLAG``):
+``decode_raw`` / ``decode_e2e_raw`` = ``decode`` / ``decode_e2e``, same errors; ``TorqueFrames``:
+a tick's two Set_Input_Torque frames, ``set_input_torque``'s bytes; ``raw_of`` / ``message_of``.
+
 Constants: ``AXIS_STATE_IDLE = 1``, ``AXIS_STATE_CLOSED_LOOP_CONTROL = 8`` (and the rest of
 ODrive's ``AxisState``), ``CONTROL_MODE_TORQUE_CONTROL = 1``, ``INPUT_MODE_PASSTHROUGH = 1``,
 ``AXIS_ERROR_*`` (ODriveError bits of fw 0.6, e.g. ``AXIS_ERROR_WATCHDOG_TIMER_EXPIRED =
@@ -99,6 +104,7 @@ ODrive's ``AxisState``), ``CONTROL_MODE_TORQUE_CONTROL = 1``, ``INPUT_MODE_PASST
 from __future__ import annotations
 
 import math
+import struct
 
 import can
 from cantools.database.errors import EncodeError
@@ -106,7 +112,8 @@ from cantools.database.errors import EncodeError
 from protocol.can_ids import *  # noqa: F401,F403  (every id, enum and name: importable from here)
 from protocol.can_ids import _E2E_NAMES, _ODRIVE, _OURS, _THETA_LSB  # noqa: F401
 from protocol.can_layout import (  # noqa: F401
-    _CRC_BYTE, _ODRIVE_LAYOUT, _OURS_LAYOUT, LAYOUTS, Layout, reference_decode, reference_encode,
+    _CRC_BYTE, _ODRIVE_LAYOUT, _OURS_LAYOUT, LAYOUTS, Layout, crc8_data_id, reference_decode,
+    reference_encode,
 )
 from protocol.e2e import E2EReceiver, E2EStatus, crc8_p01
 from protocol.errors import ProtocolError
@@ -291,16 +298,18 @@ def _payload(msg: can.Message, lay: Layout) -> bytes:
 
 
 def _decode(lay: Layout, data: bytes) -> dict:
+    """``_check_range(lay, lay.decode(data))``, compiled (protocol.can_layout)."""
     try:
-        values = lay.decode(data)
+        return lay.decode_checked(data)
+    except ProtocolError:
+        raise
     except Exception as e:  # a malformed payload must come out as the protocol's error
         raise ProtocolError(f"cannot decode {lay.name}: {e}", "invalid") from None
-    return _check_range(lay, values)
 
 
 def _crc_matches(arb: int, lay: Layout, data: bytes) -> bool:
-    i = lay.crc_byte
-    return data[i] == crc8_p01(arb, data[:i] + data[i + 1:])
+    """data's CRC byte == crc8_p01(arb, the other bytes) (arb is a standard id here)."""
+    return data[lay.crc_byte] == crc8_data_id(arb, data, lay.crc_byte)
 
 
 def decode(msg: can.Message, verify_crc: bool = True) -> tuple[str, int, dict]:
@@ -335,3 +344,107 @@ def decode_e2e(msg: can.Message, receiver: E2EReceiver, now: float):
     sig = _decode(lay, data)
     status = receiver.receive(int(sig["counter"]), True, now)
     return status, lay.name, robot, (sig if status is E2EStatus.OK else None)
+
+
+# --- raw frames (module doc) ----------------------------------------------------------------
+CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
+CAN_EFF_MASK, CAN_SFF_MASK = 0x1FFFFFFF, 0x7FF
+
+
+def raw_id(can_id: int) -> int:
+    """The arbitration id of a raw frame's can_id (python-can's reading of the flags)."""
+    return can_id & (CAN_EFF_MASK if can_id & CAN_EFF_FLAG else CAN_SFF_MASK)
+
+
+def raw_of(msg: can.Message) -> tuple[int, int, bytes]:
+    """A can.Message as a raw frame."""
+    return ((msg.arbitration_id | (CAN_EFF_FLAG if msg.is_extended_id else 0)
+             | (CAN_RTR_FLAG if msg.is_remote_frame else 0)
+             | (CAN_ERR_FLAG if msg.is_error_frame else 0)), msg.dlc, bytes(msg.data))
+
+
+def message_of(can_id: int, dlc: int, data: bytes) -> can.Message:
+    """A raw frame as a can.Message (what a python-can bus would have returned)."""
+    return can.Message(arbitration_id=raw_id(can_id), is_extended_id=bool(can_id & CAN_EFF_FLAG),
+                       is_remote_frame=bool(can_id & CAN_RTR_FLAG),
+                       is_error_frame=bool(can_id & CAN_ERR_FLAG), dlc=dlc, data=data, check=False)
+
+
+def _lookup_raw(can_id: int):
+    """:func:`_lookup` of a raw frame -> (Layout, ident, arbitration id)."""
+    arb = raw_id(can_id)
+    if can_id & CAN_EFF_FLAG:
+        raise ProtocolError(f"extended id 0x{arb:X} is not ours", "unknown_id")
+    if can_id & CAN_RTR_FLAG:
+        raise ProtocolError(f"remote frame 0x{arb:03X} not supported", "remote_frame")
+    node, cmd = arb >> 5, arb & 0x1F
+    if node <= MAX_AXIS_NODE:
+        lay = _ODRIVE_LAYOUT.get(cmd)
+        if lay is None:
+            raise ProtocolError(f"ODrive cmd 0x{cmd:02X} (id 0x{arb:03X}) not supported", "unknown_id")
+        return lay, node, arb
+    lay = _OURS_LAYOUT.get(node)
+    if lay is None or not 1 <= cmd <= MAX_ROBOT_ID:
+        raise ProtocolError(f"unknown CAN id 0x{arb:03X}", "unknown_id")
+    return lay, cmd, arb
+
+
+def _payload_raw(arb: int, dlc: int, data, lay: Layout) -> bytes:
+    if dlc != lay.length or len(data) != lay.length:
+        raise ProtocolError(f"{lay.name} (id 0x{arb:03X}) needs DLC {lay.length}, "
+                            f"got DLC {dlc} with {len(data)} data bytes", "wrong_dlc")
+    return data if type(data) is bytes else bytes(data)
+
+
+def decode_raw(can_id: int, dlc: int, data: bytes, verify_crc: bool = True) -> tuple[str, int, dict]:
+    """:func:`decode` of a raw frame."""
+    lay, ident, arb = _lookup_raw(can_id)
+    data = _payload_raw(arb, dlc, data, lay)
+    if lay.e2e and verify_crc and not _crc_matches(arb, lay, data):
+        raise ProtocolError(f"{lay.name} (id 0x{arb:03X}) CRC mismatch", "wrong_crc")
+    return lay.name, ident, _decode(lay, data)
+
+
+def decode_e2e_raw(can_id: int, dlc: int, data: bytes, receiver: E2EReceiver, now: float):
+    """:func:`decode_e2e` of a raw frame."""
+    lay, robot, arb = _lookup_raw(can_id)
+    if not lay.e2e:
+        raise ProtocolError(f"{lay.name} is not an E2E-protected frame", "unknown_id")
+    data = _payload_raw(arb, dlc, data, lay)
+    if not _crc_matches(arb, lay, data):
+        return receiver.receive(0, False, now), lay.name, robot, None
+    sig = _decode(lay, data)
+    status = receiver.receive(int(sig["counter"]), True, now)
+    return status, lay.name, robot, (sig if status is E2EStatus.OK else None)
+
+
+def _torque_pack():
+    """Set_Input_Torque's payload packer, if the DBC's layout is one float32 at bit 0 with no
+    scaling or range (so ``struct`` gives Layout.encode's bytes), else the general encoder."""
+    lay = LAYOUTS[NAME_SET_INPUT_TORQUE]
+    (name, start, length, _, _, flt, conv, lo, hi), = lay.signals
+    if start == 0 and length == 32 and flt and lay.length == 4 and lo is None and hi is None \
+            and conv.scale == 1 and conv.offset == 0:
+        return flt.pack
+    return lambda v: _encode(lay, {name: v})
+
+
+class TorqueFrames:
+    """The tick's two Set_Input_Torque frames of a robot's (right, left) nodes, checked once,
+    as raw frames: ``frames(tau_right, tau_left)`` (axis-side N*m) -> [(can_id, dlc, data)] x 2,
+    the bytes of ``set_input_torque``; ProtocolError(out_of_range) for a non-finite value."""
+
+    def __init__(self, right: int, left: int):
+        _check_node(right)
+        _check_node(left)
+        self.ids = (right << 5 | CMD_SET_INPUT_TORQUE, left << 5 | CMD_SET_INPUT_TORQUE)
+        self._pack = _torque_pack()
+
+    def frames(self, tau_right: float, tau_left: float) -> list:
+        pack = self._pack
+        try:
+            dr = pack(_finite("torque", tau_right))
+            dl = pack(_finite("torque", tau_left))
+        except (struct.error, OverflowError) as e:
+            raise ProtocolError(f"cannot encode {NAME_SET_INPUT_TORQUE}: {e}", "out_of_range") from None
+        return [(self.ids[0], 4, dr), (self.ids[1], 4, dl)]

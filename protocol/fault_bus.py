@@ -22,7 +22,9 @@ feedback: heartbeats, encoder estimates, localisation fixes), ``tx`` to what it 
 
 Seeded (``random.Random(seed)``): the same seed and the same frame sequence give the same
 faults.  ``counts`` holds the frames affected per ``<direction>_<kind>``.  Everything else
-(``fileno``, ``shutdown``, ``state``...) is the inner bus's.
+(``fileno``, ``shutdown``, ``state``...) is the inner bus's.  ``recv_raw`` / ``send_raw_many``
+(the loops' raw frames, protocol.can_codec) pass a frame through as it is while no fault
+of its direction is active, and through the same rules as a can.Message otherwise.
 """
 from __future__ import annotations
 
@@ -34,7 +36,7 @@ from typing import Callable, Iterable, Mapping
 import can
 
 from protocol import can_codec as cc
-from protocol.bus import send_burst
+from protocol.bus import raw_receiver, send_burst, send_raw
 
 KINDS = ("drop", "delay", "duplicate", "corrupt", "silent")
 _E2E_NODES = (cc.POSE_NODE, cc.STATUS_NODE)
@@ -73,6 +75,7 @@ class FaultBus:
         self._held: list[tuple[float, int, str, can.Message]] = []   # (release t, n, dir, msg)
         self._ready: list[can.Message] = []                          # rx frames due now
         self._n = itertools.count()
+        self._recv_raw = None
 
     # --- fault selection ------------------------------------------------------------------
     def _active(self, t: float | None, direction: str) -> list[dict]:
@@ -136,7 +139,9 @@ class FaultBus:
     def send_many(self, msgs, timeout: float | None = None) -> None:
         """A burst: each frame's faults as in :meth:`send`, the frames that pass now in one
         burst of the inner bus (never the inner bus's send_many around the faults)."""
-        t = self.time_fn()
+        self._send_many(msgs, timeout, self.time_fn())
+
+    def _send_many(self, msgs, timeout, t) -> None:
         self._release_due(t)
         now = []
         for msg in msgs:
@@ -162,6 +167,34 @@ class FaultBus:
                     heapq.heappush(self._held, (release, next(self._n), "rx", m))
             timeout = 0.0 if timeout is not None else timeout
         return self._ready.pop(0)
+
+    def recv_raw(self):
+        """:meth:`recv` (0.0) as a raw frame (can_id, dlc, data), or None."""
+        t = self.time_fn()
+        self._release_due(t)
+        if self._recv_raw is None:
+            self._recv_raw = raw_receiver(self.bus)
+        while not self._ready:
+            raw = self._recv_raw()
+            if raw is None:
+                return None
+            if not self._active(t, "rx"):
+                return raw
+            for release, m in self._apply(cc.message_of(*raw), "rx", t):
+                if release < 0:
+                    self._ready.append(m)
+                else:
+                    heapq.heappush(self._held, (release, next(self._n), "rx", m))
+        return cc.raw_of(self._ready.pop(0))
+
+    def send_raw_many(self, frames, timeout: float | None = None) -> None:
+        """:meth:`send_many` of raw frames (can_id, dlc, data)."""
+        t = self.time_fn()
+        if self._active(t, "tx"):
+            self._send_many([cc.message_of(*f) for f in frames], timeout, t)
+            return
+        self._release_due(t)
+        send_raw(self.bus, frames, timeout)
 
     def shutdown(self) -> None:
         self.bus.shutdown()

@@ -48,7 +48,9 @@ datagram; ``send_many`` packs a burst (a robot's two torque commands, the plant'
 of one robot) into as few datagrams as fit in ``MAX_DATAGRAM`` bytes (below the 1500-byte
 MTU of a veth link), in order: every receiver still sees each frame on its own, in the order
 sent, as on a CAN bus, for one system call instead of one per frame.  A datagram with any
-malformed record is counted once and skipped whole.
+malformed record is counted once and skipped whole.  ``recv_raw`` / ``send_raw_many``: the
+loops' path without ``can.Message`` (protocol.can_codec's raw frames), the same datagrams,
+checks, order and stats as ``recv(0.0)`` / ``send_many``.
 """
 
 from __future__ import annotations
@@ -63,6 +65,8 @@ import time
 import zlib
 
 import can
+
+from protocol.can_codec import message_of, raw_of
 
 MAGIC = b"FCAN"
 VERSION = 1
@@ -175,6 +179,8 @@ class LoopbackUdpBus(can.BusABC):
         self._seq = 0
         self._peers: dict[int, int] = {}
         self._rxq: collections.deque = collections.deque()   # frames of a multi-frame datagram
+        self._rawq, self._buf = collections.deque(), bytearray(65535)   # recv_raw's
+        self._view = memoryview(self._buf)
         self.stats = {"sent": 0, "received": 0, "malformed": 0, "foreign": 0, "lost": 0, "own": 0}
 
         ifindex = socket.if_nametoindex(ifname)
@@ -235,9 +241,85 @@ class LoopbackUdpBus(can.BusABC):
                 raise can.CanOperationError("formation_udp: send timed out") from None
             self._sock.sendto(dgram, (self.group, self.port))
 
+    def send_raw_many(self, frames, timeout: float | None = None) -> None:
+        """:meth:`send_many` of raw data frames (can_id, dlc, data): the same datagrams."""
+        parts: list[bytes] = []
+        size = 0
+        pack, chan, sender = _HEADER.pack, self._chan & 0xFFFFFFFF, self._sender
+        for can_id, dlc, data in frames:
+            self._seq = seq = (self._seq + 1) & 0xFFFFFFFF
+            flags = (can_id >> 31) | (can_id >> 29 & _F_RTR) | (can_id >> 27 & _F_ERR)
+            if flags & _F_RTR:
+                data = b""
+            rec = pack(MAGIC, VERSION, flags, dlc, len(data), chan, sender, seq,
+                       can_id & (0x1FFFFFFF if flags & _F_EXT else 0x7FF)) + data
+            if parts and size + len(rec) > MAX_DATAGRAM:
+                self._sendto(b"".join(parts), timeout)
+                parts, size = [], 0
+            parts.append(rec)
+            size += len(rec)
+            self.stats["sent"] += 1
+        if parts:
+            self._sendto(b"".join(parts), timeout)
+
+    def recv_raw(self):
+        """The next frame as (can_id, dlc, data), None if none waits (never blocks)."""
+        if self._rawq:
+            return self._rawq.popleft()
+        if self._rxq or self._filters:          # recv's queue / python-can's own filtering
+            msg = self.recv(0.0)
+            return None if msg is None else raw_of(msg)
+        while True:
+            try:
+                n = self._sock.recv_into(self._buf)
+            except BlockingIOError:
+                return None
+            if self._accept(bytes(self._view[:n]), None):
+                return self._rawq.popleft()
+
+    def _accept(self, buf: bytes, now: float | None) -> bool:
+        """A datagram's frames for us onto the raw queue (``now`` None) or recv's; stats."""
+        try:
+            recs = _records(buf)
+        except (ValueError, struct.error):
+            self.stats["malformed"] += 1
+            return False
+        q = self._rawq if now is None else self._rxq
+        for flags, dlc, chan, sender, seq, arb, data in recs:
+            if chan != self._chan:
+                self.stats["foreign"] += 1
+                continue
+            own = sender == self._sender
+            if own and not self.receive_own_messages:
+                continue                 # (no frame built for our own frames)
+            if own:
+                self.stats["own"] += 1
+            else:
+                last = self._peers.get(sender)
+                if last is not None:
+                    gap = (seq - last - 1) & 0xFFFFFFFF
+                    if gap < 0x80000000:
+                        self.stats["lost"] += gap
+                self._peers[sender] = seq
+                self.stats["received"] += 1
+            if now is None:           # the flags' bits 0..2 are can_id's EFF, RTR, ERR (31..29)
+                q.append((arb | (flags & 1) << 31 | (flags & 2) << 29 | (flags & 4) << 27, dlc, data))
+                continue
+            msg = _message(flags, dlc, arb, data)
+            if own:
+                msg.is_rx = False
+            msg.timestamp = now
+            msg.channel = self.channel
+            q.append(msg)
+        return bool(q)
+
     def _recv_internal(self, timeout: float | None):
         if self._rxq:
             return self._rxq.popleft(), False
+        if self._rawq:                   # left by recv_raw
+            msg = message_of(*self._rawq.popleft())
+            msg.timestamp, msg.channel = time.time(), self.channel
+            return msg, False
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             try:
@@ -251,36 +333,7 @@ class LoopbackUdpBus(can.BusABC):
                 if not select.select([self._sock], [], [], wait)[0]:
                     return None, False
                 continue
-            try:
-                recs = _records(buf)
-            except (ValueError, struct.error):
-                self.stats["malformed"] += 1
-                continue
-            now = time.time()
-            for flags, dlc, chan, sender, seq, arb, data in recs:
-                if chan != self._chan:
-                    self.stats["foreign"] += 1
-                    continue
-                own = sender == self._sender
-                if own:
-                    if not self.receive_own_messages:
-                        continue             # (no can.Message built for our own frames)
-                    self.stats["own"] += 1
-                else:
-                    last = self._peers.get(sender)
-                    if last is not None:
-                        gap = (seq - last - 1) & 0xFFFFFFFF
-                        if gap < 0x80000000:
-                            self.stats["lost"] += gap
-                    self._peers[sender] = seq
-                    self.stats["received"] += 1
-                msg = _message(flags, dlc, arb, data)
-                if own:
-                    msg.is_rx = False
-                msg.timestamp = now
-                msg.channel = self.channel
-                self._rxq.append(msg)
-            if self._rxq:
+            if self._accept(buf, time.time()):
                 return self._rxq.popleft(), False
 
     def shutdown(self) -> None:
