@@ -177,6 +177,9 @@ duration = {silent_for}
     brake = braked(s.scn, state, tau, i)
     t_zero = first_time(t, brake, f_start)
     t_torque = first_time(t, ~brake, f_end)           # commanded torque again: re-armed
+    assert t_zero is not None, f"robot 2's axes never braked after the fault at {f_start} s"
+    assert t_torque is not None, (f"robot 2 never commanded torque again after the fault's "
+                                  f"end at {f_end} s ({last.mode}: {last.reason})")
     fe = formation_error(s.scn, state, ids)
     gap = float(np.max(fe[2][(t >= f_start) & (t < f_end + 0.5)]))
     rejoin = first_time(t, fe[2] < 0.1, t_torque)
