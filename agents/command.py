@@ -6,6 +6,7 @@ and the next tick sends again.
 from __future__ import annotations
 
 from protocol import can_codec as cc
+from protocol.can_frames import TorqueFrames
 from protocol.bus import send_burst, send_raw
 
 
@@ -17,7 +18,7 @@ class CommandOutput:
         self.clock = clock
         self.counters = counters
         self.torque_sent = float("nan")   # clock time of the newest torque burst
-        self._torque = cc.TorqueFrames(self.right, self.left)     # the nodes checked once
+        self._torque = TorqueFrames(self.right, self.left)     # the nodes checked once
 
     def send(self, msg) -> None:
         self.send_many((msg,))

@@ -7,7 +7,7 @@ for another robot's node is counted as foreign, a bad one rejected by kind.
 from __future__ import annotations
 
 from protocol import can_codec as cc
-from protocol.bus import raw_receiver, send_burst
+from protocol.bus import raw_receiver, send_burst, send_raw
 from protocol.e2e import counter_at
 from protocol.errors import ProtocolError
 
@@ -20,6 +20,13 @@ class CanIO:
         try:
             send_burst(bus, msgs)
             self.counters["can_tx"] += len(msgs)
+        except Exception:
+            self.counters["can_errors"] += 1
+
+    def send_raw(self, bus, frames) -> None:
+        try:
+            send_raw(bus, frames)
+            self.counters["can_tx"] += len(frames)
         except Exception:
             self.counters["can_errors"] += 1
 
@@ -70,18 +77,18 @@ class CanIO:
 
         The fix's E2E alive counter is protocol.e2e.counter_at(tick) (+1 per frame, so a
         robot can tell a burst of an earlier or later tick from the current one)."""
-        pose = self.loc.measure(self.plant.state)
+        pose = self.loc.measure(self.plant.state).tolist()
         c = counter_at(tick)
         for i, rid in enumerate(self.ids):
             # one burst per robot (one datagram on the fallback bus), the fix last: it
             # ends the burst for the robot (agents.feedback.Feedback.drain)
-            burst = [cc.encoder_estimates(ax.node_id, ax.pos, ax.vel) for ax in self.robot_axes[i]]
+            sf = self.sensor_frames[i]
+            burst = sf.encoders([(ax.node_id, ax.pos, ax.vel) for ax in self.robot_axes[i]])
             try:
-                burst.append(cc.pose(rid, float(pose[i, 0]), float(pose[i, 1]),
-                                     float(pose[i, 2]), c))
+                burst.append(sf.fix(*pose[i], c))
             except ProtocolError:
                 self.counters["can_errors"] += 1
-            self.send_many(self.buses[rid], burst)
+            self.send_raw(self.buses[rid], burst)
 
     def send_heartbeats(self) -> None:
         for i, rid in enumerate(self.ids):

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import select
 import sys
 import time
@@ -52,6 +53,7 @@ from plant.localisation import Localisation
 from plant.physics import PhysicsGrid
 from plant.publish import Publish
 from protocol import can_codec as cc
+from protocol.can_frames import SensorFrames
 from protocol import keys
 from protocol import records
 from protocol.rejects import Rejects
@@ -119,6 +121,9 @@ class PlantProcess(CanIO, PhysicsGrid, Publish):
             a_r = Axis(right, "right", wd, lim, brake)
             self.axes[left], self.axes[right] = a_l, a_r
             self.robot_axes.append((a_r, a_l))
+        # the sensor burst's frames, their nodes checked once (plant.can_io.send_sensors)
+        self.sensor_frames = [SensorFrames(rid, (a_r.node_id, a_l.node_id))
+                              for rid, (a_r, a_l) in zip(self.ids, self.robot_axes)]
 
     def _make_records(self, scn) -> None:
         """The truth per control tick (arrays for plant.npz), the checkpoint writer and the
@@ -303,7 +308,15 @@ def run(args) -> int:
     if args.resume and not checkpoint.restore(proc):
         runtime.log("plant", "--resume: no usable checkpoint, starting afresh")
     try:
-        proc.run()
+        if os.environ.get("FORMATION_PROFILE"):         # developer aid, as agents/robot.py's
+            import cProfile                             # (CPU time of the loop's thread)
+            prof = cProfile.Profile(time.thread_time)
+            try:
+                prof.runcall(proc.run)
+            finally:
+                prof.dump_stats(f"{os.environ['FORMATION_PROFILE']}.plant")
+        else:
+            proc.run()
     finally:
         proc.shutdown()
         try:

@@ -91,8 +91,8 @@ the status is OK).
 
 Raw frames (the loops' path, no ``can.Message``): ``(can_id, dlc, data)``, can_id as in
 SocketCAN's ``struct can_frame`` (id | ``CAN_EFF_FLAG`` / ``CAN_RTR_FLAG`` / ``CAN_ERR_FLAG``):
-``decode_raw`` / ``decode_e2e_raw`` = ``decode`` / ``decode_e2e``, same errors; ``TorqueFrames``:
-a tick's two Set_Input_Torque frames, ``set_input_torque``'s bytes; ``raw_of`` / ``message_of``.
+``decode_raw`` / ``decode_e2e_raw`` = ``decode`` / ``decode_e2e``, same errors; ``raw_of`` /
+``message_of``.  The loops' cyclic frames built as raw frames: protocol.can_frames.
 
 Constants: ``AXIS_STATE_IDLE = 1``, ``AXIS_STATE_CLOSED_LOOP_CONTROL = 8`` (and the rest of
 ODrive's ``AxisState``), ``CONTROL_MODE_TORQUE_CONTROL = 1``, ``INPUT_MODE_PASSTHROUGH = 1``,
@@ -104,7 +104,6 @@ ODrive's ``AxisState``), ``CONTROL_MODE_TORQUE_CONTROL = 1``, ``INPUT_MODE_PASST
 from __future__ import annotations
 
 import math
-import struct
 
 import can
 from cantools.database.errors import EncodeError
@@ -115,7 +114,7 @@ from protocol.can_layout import (  # noqa: F401
     _CRC_BYTE, _ODRIVE_LAYOUT, _OURS_LAYOUT, LAYOUTS, Layout, crc8_data_id, reference_decode,
     reference_encode,
 )
-from protocol.e2e import E2EReceiver, E2EStatus, crc8_p01
+from protocol.e2e import E2EReceiver, E2EStatus
 from protocol.errors import ProtocolError
 
 
@@ -219,24 +218,34 @@ def encoder_estimates(node: int, pos_turns: float, vel_turns_s: float) -> can.Me
 # --- our E2E-protected frames --------------------------------------------------------------
 
 def _e2e(name: str, arbitration_id: int, data: dict) -> can.Message:
-    msg = DB.get_message_by_name(name)
+    return _message(arbitration_id, e2e_payload(name, arbitration_id, data))
+
+
+def e2e_payload(name: str, arbitration_id: int, data: dict) -> bytes:
+    """The payload of E2E frame ``name``: ``data``'s signals, the CRC over the data id and
+    the other bytes in its byte."""
     data["CRC"] = 0
-    payload = bytearray(_encode(msg, data))
+    payload = bytearray(_encode(DB.get_message_by_name(name), data))
     i = _CRC_BYTE[name]
-    payload[i] = crc8_p01(arbitration_id, bytes(payload[:i] + payload[i + 1:]))
-    return _message(arbitration_id, bytes(payload))
+    payload[i] = crc8_data_id(arbitration_id, payload, i)
+    return bytes(payload)
 
 
 def pose(robot_id: int, x: float, y: float, theta: float, counter: int) -> can.Message:
     """Pose of ``robot_id``: x, y in m (+-262.143), theta in rad (wrapped), counter 0..14."""
     _check_robot(robot_id)
+    return _message(POSE_BASE_ID | robot_id, pose_payload(robot_id, x, y, theta, counter))
+
+
+def pose_payload(robot_id: int, x: float, y: float, theta: float, counter: int) -> bytes:
+    """The Pose frame's payload (:func:`pose`; ``robot_id`` checked by the caller)."""
     x = _finite("x", x)
     y = _finite("y", y)
     q = round(wrap_angle(_finite("theta", theta)) / _THETA_LSB)
     if q >= 8192:                     # rounds up to +pi: the same angle as -pi
         q -= 16384
-    return _e2e(NAME_POSE, POSE_BASE_ID | robot_id,
-                {"Counter": counter, "X": x, "Y": y, "Theta": q * _THETA_LSB})
+    return e2e_payload(NAME_POSE, POSE_BASE_ID | robot_id,
+                       {"Counter": counter, "X": x, "Y": y, "Theta": q * _THETA_LSB})
 
 
 def robot_status(robot_id: int, mode: int, counter: int, *, done: bool = False,
@@ -416,35 +425,3 @@ def decode_e2e_raw(can_id: int, dlc: int, data: bytes, receiver: E2EReceiver, no
     sig = _decode(lay, data)
     status = receiver.receive(int(sig["counter"]), True, now)
     return status, lay.name, robot, (sig if status is E2EStatus.OK else None)
-
-
-def _torque_pack():
-    """Set_Input_Torque's payload packer, if the DBC's layout is one float32 at bit 0 with no
-    scaling or range (so ``struct`` gives Layout.encode's bytes), else the general encoder."""
-    lay = LAYOUTS[NAME_SET_INPUT_TORQUE]
-    (name, start, length, _, _, flt, conv, lo, hi), = lay.signals
-    if start == 0 and length == 32 and flt and lay.length == 4 and lo is None and hi is None \
-            and conv.scale == 1 and conv.offset == 0:
-        return flt.pack
-    return lambda v: _encode(lay, {name: v})
-
-
-class TorqueFrames:
-    """The tick's two Set_Input_Torque frames of a robot's (right, left) nodes, checked once,
-    as raw frames: ``frames(tau_right, tau_left)`` (axis-side N*m) -> [(can_id, dlc, data)] x 2,
-    the bytes of ``set_input_torque``; ProtocolError(out_of_range) for a non-finite value."""
-
-    def __init__(self, right: int, left: int):
-        _check_node(right)
-        _check_node(left)
-        self.ids = (right << 5 | CMD_SET_INPUT_TORQUE, left << 5 | CMD_SET_INPUT_TORQUE)
-        self._pack = _torque_pack()
-
-    def frames(self, tau_right: float, tau_left: float) -> list:
-        pack = self._pack
-        try:
-            dr = pack(_finite("torque", tau_right))
-            dl = pack(_finite("torque", tau_left))
-        except (struct.error, OverflowError) as e:
-            raise ProtocolError(f"cannot encode {NAME_SET_INPUT_TORQUE}: {e}", "out_of_range") from None
-        return [(self.ids[0], 4, dr), (self.ids[1], 4, dl)]

@@ -3,6 +3,7 @@ on the fallback bus, on SocketCAN (a fake socket carrying struct can_frame bytes
 has no AF_CAN) and through the FaultBus; each held equal to the python-can path it replaces,
 on random frames (ids, flags, DLCs, payloads), so a misparse fails here."""
 import errno
+import math
 import os
 import random
 import socket
@@ -15,6 +16,7 @@ from can.interfaces.socketcan import socketcan as pcsc
 
 from protocol import can_codec as cc
 from protocol.bus import LinkSocketcanBus, parse_can_frame, raw_receiver, send_raw
+from protocol.can_frames import SensorFrames, TorqueFrames
 from protocol.can_layout import LAYOUTS, crc8_data_id
 from protocol.e2e import E2EReceiver, crc8_p01
 from protocol.errors import ProtocolError
@@ -126,7 +128,7 @@ def test_table_crc_equals_crc8_p01():
 
 def test_torque_frames_are_set_input_torque_byte_for_byte():
     rng = random.Random(6)
-    tf = cc.TorqueFrames(5, 4)
+    tf = TorqueFrames(5, 4)
     values = [0.0, -0.0, 1.5, -3.25, 3.4028234663852886e38, -3.4028234663852886e38, 1e-45, 5e-324,
               float("nan"), float("inf"), -float("inf"), 3.5e38, 1, True]
     values += [rng.uniform(-10, 10) for _ in range(500)] + [rng.uniform(-1, 1) * 10 ** rng.randrange(-40, 40) for _ in range(500)]
@@ -135,7 +137,31 @@ def test_torque_frames_are_set_input_torque_byte_for_byte():
         got = outcome(lambda: tf.frames(v, v))
         assert got == want, v
     with pytest.raises(ProtocolError):
-        cc.TorqueFrames(56, 4)
+        TorqueFrames(56, 4)
+
+
+def test_sensor_frames_are_encoder_estimates_and_pose_byte_for_byte():
+    """The plant's raw sensor burst against can_codec's encoders, on edge and random values
+    (non-finite, float32 overflow, positions at and beyond the Pose frame's range, every
+    counter, angles round +-pi): the same bytes, or the same ProtocolError kind."""
+    rng = random.Random(7)
+    sf = SensorFrames(3, (6, 7))
+    edge = [0.0, -0.0, 1.5, 3.4028234663852886e38, 3.5e38, float("nan"), float("inf"), 1e-45,
+            262.143, 262.1435, -262.144, -262.1445, 300.0, math.pi, -math.pi, 3.1416, 1]
+    for _ in range(3000):
+        a, b, c, d = (rng.choice(edge) if rng.random() < 0.2 else rng.uniform(-400, 400)
+                      for _ in range(4))
+        x, y, th = (rng.choice(edge) if rng.random() < 0.2 else rng.uniform(-300, 300)
+                    for _ in range(3))
+        k = rng.randrange(15)
+        want = outcome(lambda: [cc.raw_of(cc.encoder_estimates(6, a, b)),
+                                cc.raw_of(cc.encoder_estimates(7, c, d))])
+        assert outcome(lambda: sf.encoders(((6, a, b), (7, c, d)))) == want, (a, b, c, d)
+        want = outcome(lambda: cc.raw_of(cc.pose(3, x, y, th, k)))
+        assert outcome(lambda: sf.fix(x, y, th, k)) == want, (x, y, th, k)
+    for bad in ((0, (6, 7)), (3, (6, 56))):
+        with pytest.raises(ProtocolError):
+            SensorFrames(*bad)
 
 
 # --- the fallback bus --------------------------------------------------------------------
