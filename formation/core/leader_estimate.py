@@ -116,12 +116,13 @@ def predict(state: State, dt: float) -> State:
     if dt <= 0.0:
         return state
     v, w, th = state.v, state.w, state.theta
-    if abs(w) < 1e-6:
-        dx, dy = v * dt * math.cos(th), v * dt * math.sin(th)
-    else:
-        dx = v / w * (math.sin(th + w * dt) - math.sin(th))
-        dy = -v / w * (math.cos(th + w * dt) - math.cos(th))
-    return State(state.x + dx, state.y + dy, wrap(th + w * dt), v, w)
+    # the chord of the arc: length v dt sinc(w dt / 2), along the mid-arc heading; exact
+    # for every w, and free of the v / w (sin - sin) cancellation at small turn rates
+    half = 0.5 * w * dt
+    sinc = 1.0 - half * half / 6.0 if abs(half) < 1e-4 else math.sin(half) / half
+    chord, mid = v * dt * sinc, th + half
+    return State(state.x + chord * math.cos(mid), state.y + chord * math.sin(mid),
+                 wrap(th + w * dt), v, w)
 
 
 @dataclass(frozen=True)

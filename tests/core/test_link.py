@@ -91,6 +91,23 @@ def test_predict_composes(th, v, w, dt):
     assert (a.x, a.y) == pytest.approx((b.x, b.y), abs=1e-9)
 
 
+@pytest.mark.parametrize("w", [0.0, 1.19e-7, -3e-7, 9.9e-7, 1e-6, -1.01e-6, 2e-5, 1e-4, 3e-3])
+def test_predict_is_the_exact_arc_at_small_turn_rates(w):
+    """Around the turn rates where a straight-line shortcut or the v / w (sin - sin) form
+    lose accuracy (hypothesis found 1.19e-7: 1.2e-7 m apart): halves compose, and the
+    point is on the arc's circle (or the line) to 1e-9 m."""
+    s0 = State(0.0, 0.0, 0.3, 1.0, w)
+    for dt in (0.01, 0.5, 2.0):
+        a, b = predict(predict(s0, dt / 2), dt / 2), predict(s0, dt)
+        assert (a.x, a.y) == pytest.approx((b.x, b.y), abs=1e-9)
+        n = 4000                         # the arc integrated in small straight steps
+        x = y = 0.0
+        for k in range(n):
+            th = 0.3 + w * dt * (k + 0.5) / n
+            x, y = x + dt / n * math.cos(th), y + dt / n * math.sin(th)
+        assert (b.x, b.y) == pytest.approx((x, y), abs=1e-9)
+
+
 def test_leader_estimate_discards_old_and_duplicates_and_goes_stale():
     est = LeaderEstimate(staleness_limit=0.5, prediction=True)
     assert est.estimate(0.0) is None
