@@ -1,15 +1,17 @@
 """Success rate on worlds nobody drew (formation.worlds), in the lock-step simulator.
 
     python -m benchmarks.worlds [--families clutter,passage,...] [--seeds 0-49]
-                                [--jobs 2] [--out results/worlds]
+                                [--jobs 2] [--out results/worlds] [--chain-frame]
 
 Per family: success (leader at its goal, every follower back in its slot, zero
 collisions, no envelope violation), failures by cause (stalled / looping / timeout: the
 leader not at its goal; obstacle or robot collision; follower not in its slot; envelope),
 follower error to the commanded slot and to the nominal l-psi slot (median / p90 / max
 over the worlds' per-follower medians and maxima), and time to goal against the
-straight-line time at 0.5 m/s.  Writes ``worlds.json`` and ``failed.png`` (the failed
-worlds' paths) in --out.
+straight-line time at 0.5 m/s, and the worst ratio of a depth's formation error rms to
+depth 1's (chains: string stability; in the chain frame with --chain-frame, which runs
+every Agent with ``use_chain_frame``).  Writes ``worlds.json`` and ``failed.png`` (the
+failed worlds' paths) in --out.
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from formation import sim, worlds
-from formation.metrics import compute_metrics
+from formation.metrics import chain_depths, compute_metrics, frame_errors
 from formation.report import grid_from_rows
 
 LOOP_WINDOW = 40.0      # s: the leader's last LOOP_WINDOW s decide stalled / looping / timeout
@@ -60,14 +62,32 @@ def cause(scn, cols, m: dict) -> str | None:
     return None
 
 
-def run_world(job: tuple[str, int]) -> dict:
-    family, seed = job
+def frame_depth_rms(scn, cols) -> dict[str, float]:
+    """Per chain depth, the largest rms error in the chain frame (formation.metrics)."""
+    depth = chain_depths(scn)
+    out: dict[str, float] = {}
+    for rid, e in frame_errors(scn, grid_from_rows(cols)).items():
+        d = str(depth[rid])
+        out[d] = max(out.get(d, 0.0), float(np.sqrt(np.mean(e * e))))
+    return dict(sorted(out.items(), key=lambda kv: int(kv[0])))
+
+
+def depth_ratio(rms: dict | None) -> float | None:
+    """The largest rms of a depth over depth 1's (1.0 for a single level)."""
+    if not rms or not rms.get("1"):
+        return None
+    return max(rms.values()) / rms["1"]
+
+
+def run_world(job: tuple) -> dict:
+    family, seed, chain_frame = (*job, False)[:3]
     scn = worlds.world(family, seed)
-    r = sim.run(scn)
+    r = sim.run(scn, configure=(lambda a: a.use_chain_frame()) if chain_frame else None)
     m = compute_metrics(scn, r.cols, r.wall_time, slots=r.slots)
     lead = scn.leaders[0]
     straight = math.dist(lead.start[:2], lead.goal) / 0.5
     fol = {k: v for k, v in m["robots"].items() if v["role"] == "follower"}
+    frame_rms = frame_depth_rms(scn, r.cols)
     out = {"family": family, "seed": seed, "world": scn.name, "cause": cause(scn, r.cols, m),
            "wall_time": r.wall_time, "sim_time": r.sim_time,
            "time_to_goal": m["robots"][str(lead.id)]["time_to_goal"], "straight_time": straight,
@@ -78,6 +98,9 @@ def run_world(job: tuple[str, int]) -> dict:
            "nominal_median": [v.get("formation_error_median") for v in fol.values()],
            "nominal_max": [v["formation_error_max"] for v in fol.values()],
            "depth_rms": m.get("formation_error_rms_by_depth"),
+           "frame_depth_rms": frame_rms,
+           "depth_ratio": depth_ratio(frame_rms if chain_frame
+                                      else m.get("formation_error_rms_by_depth")),
            "outcomes": {k: v.get("outcome") for k, v in m["robots"].items()}}
     g = grid_from_rows(r.cols)
     step = max(1, len(g.t) // 400)
@@ -111,6 +134,7 @@ def summary(results: list[dict]) -> dict:
             "nominal_median": _stats(x for r in rs for x in r["nominal_median"]),
             "nominal_max": _stats(x for r in rs for x in r["nominal_max"]),
             "time_over_straight": _stats(ratio),
+            "depth_ratio": _stats(r["depth_ratio"] for r in rs),
             "failed": [r["world"] for r in rs if r["cause"]],
         }
     return fams
@@ -120,13 +144,14 @@ def table(fams: dict) -> str:
     def f(v):
         return "-" if v is None else f"{v:.3f}"
     lines = [f"{'family':<8} {'success':>9} {'coll':>5}  {'cmd med/p90/max (m)':<22} "
-             f"{'nominal med/p90 (m)':<20} {'t/straight':>10}  failures"]
+             f"{'nominal med/p90 (m)':<20} {'t/straight':>10} {'depth/1':>7}  failures"]
     for fam, s in fams.items():
         c, nm = s["commanded_median"], s["nominal_median"]
         lines.append(f"{fam:<8} {s['succeeded']:>4}/{s['worlds']:<4} {s['collisions']:>5}  "
                      f"{f(c['median'])}/{f(c['p90'])}/{f(s['commanded_max']['max']):<10} "
                      f"{f(nm['median'])}/{f(nm['p90']):<13} "
-                     f"{f(s['time_over_straight']['median']):>10}  "
+                     f"{f(s['time_over_straight']['median']):>10} "
+                     f"{f(s['depth_ratio']['max']):>7}  "
                      + (", ".join(f"{k} {v}" for k, v in s["causes"].items()) or "-"))
     return "\n".join(lines)
 
@@ -167,6 +192,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="0-49")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", default="results/worlds")
+    ap.add_argument("--chain-frame", action="store_true",
+                    help="every slot of a chain turned by its root leader (Agent.use_chain_frame)")
     a = ap.parse_args(argv)
     fams = [f.strip() for f in a.families.split(",") if f.strip()]
     bad = [f for f in fams if f not in worlds.FAMILIES]
@@ -179,7 +206,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"benchmarks.worlds: error: {e}", file=sys.stderr)
         return 2
-    jobs = [(f, s) for f in fams for s in seeds]
+    jobs = [(f, s, a.chain_frame) for f in fams for s in seeds]
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -193,7 +220,8 @@ def main(argv=None) -> int:
     print(file=sys.stderr)
     fam_sum = summary(results)
     print(table(fam_sum))
-    (out / "worlds.json").write_text(json.dumps({"seeds": a.seeds, "families": fam_sum,
+    (out / "worlds.json").write_text(json.dumps({"seeds": a.seeds, "chain_frame": a.chain_frame,
+                                                 "families": fam_sum,
                                                  "worlds": [{k: v for k, v in r.items() if k != "path"}
                                                             for r in results]}, indent=1))
     sheet = failed_sheet(results, out / "failed.png")

@@ -65,6 +65,37 @@ def formation_errors(scn: Scenario, grid: Grid) -> dict[int, np.ndarray]:
     return {s.id: err[:, k] for k, s in enumerate(followers)}
 
 
+def chain_roots(scn: Scenario) -> dict[int, int]:
+    """Follower id -> the leader at the root of its chain."""
+    by_id = {r.id: r for r in scn.robots}
+    out = {}
+    for s in scn.robots:
+        rid = s.id
+        while by_id[rid].role == "follower" and by_id[rid].leader in by_id:
+            rid = by_id[rid].leader
+        out[s.id] = rid
+    return out
+
+
+def frame_errors(scn: Scenario, grid: Grid) -> dict[int, np.ndarray]:
+    """Follower id -> (T,) distance to its slot in the chain frame (Agent.use_chain_frame):
+    eq. (22) from its leader's TRUE position, the l-psi offset turned by the chain's root
+    leader's TRUE heading.  A follower of the root leader: ``formation_errors``."""
+    followers = [s for s in scn.robots if s.role == "follower"]
+    if not followers:
+        return {}
+    roots = chain_roots(scn)
+    d = float(scn.robot.get("castor_offset", 0.0))
+    out = {}
+    for s in followers:
+        i, j, r = grid.col(s.leader), grid.col(s.id), grid.col(roots[s.id])
+        th = grid["theta"][:, r]
+        sx = grid["x"][:, i] - d * np.cos(th) + s.separation * np.cos(s.bearing + th)
+        sy = grid["y"][:, i] - d * np.sin(th) + s.separation * np.sin(s.bearing + th)
+        out[s.id] = np.hypot(grid["x"][:, j] - sx, grid["y"][:, j] - sy)
+    return out
+
+
 def commanded_errors(scn: Scenario, grid: Grid, slots) -> dict[int, np.ndarray]:
     """Follower id -> (T,) distance to the slot it was commanded (``slots`` (T, N, 2), the
     simulator's record: the contracted slot where the formation narrows,

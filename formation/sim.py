@@ -12,7 +12,9 @@ applying its last torque until the axis watchdog ([plant] watchdog_timeout) expi
 from then on brakes the wheels (formation.core.dynamics.watchdog_brake), as the plant
 process's axes do.  With ``skip`` every follower hears its leader through a
 LeaderEstimate (staleness, prediction), so a frozen leader's followers stop as they do
-in the processes.  ``configure(agent)`` (optional) adjusts each Agent before the run.
+in the processes.  ``configure(agent)`` (optional) adjusts each Agent before the run,
+e.g. ``Agent.use_chain_frame``: each follower is then handed its leader's ``frame_out``
+of the same tick directly (the processes have no such field in the pose yet).
 """
 from __future__ import annotations
 
@@ -77,6 +79,7 @@ class _Team:
 
     def __init__(self, scn, ids: list, agents: dict, params, skip) -> None:
         self.index = index = {rid: i for i, rid in enumerate(ids)}
+        self.ids = ids
         order = [(index[r.id], r, index.get(r.leader)) for r in scn.chain_order()]
         self.agents = agents
         n = len(ids)
@@ -113,7 +116,8 @@ class _Team:
             fl = None
             if agent.follower_slots and agent.role == "leader":   # the ones it hears from
                 fl = self.followers_heard(agent, t, states)
-            cmd = agent.step(t, states[i], leader, obstacles, neighbours[i], fl)
+            frame = self.agents[self.ids[li]].frame_out if li is not None else None
+            cmd = agent.step(t, states[i], leader, obstacles, neighbours[i], fl, frame)
             ref = cmd.ref
             out[i] = (cmd.tau_right, cmd.tau_left, ref.x, ref.y, ref.theta, cmd.s1, cmd.s2)
             all_done &= cmd.done

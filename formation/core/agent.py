@@ -137,6 +137,8 @@ class Agent:
         self.castor = params.castor_offset
         self.follower_columns: dict[int, float] = {}  # id -> column distance (contraction)
         self.trail = Trail()               # own positions, for the followers' column places
+        self.chain_frame = False           # hand our slot's frame on to our followers (step)
+        self.frame_out = None              # that frame, (heading, turn rate), or None
 
     @classmethod
     def from_scenario(cls, scn, robot_id: int, guide=PLAN) -> "Agent":
@@ -165,6 +167,18 @@ class Agent:
                                             if r.role == "follower" and r.leader == spec.leader])
             agent.follower_columns = {f: cols[f] for f in agent.follower_slots}
         return agent
+
+    def use_chain_frame(self, on: bool = True) -> None:
+        """Every robot of the team at once: a follower hands its slot's frame on to its
+        followers (``step``'s ``frame``), so its own heading turns no slot behind it and it
+        need not limit its turning for them (FollowerPlanner ``reach``); a leader turns
+        on wide arcs in free space (LeaderPlanner ``wide_arcs``)."""
+        self.chain_frame = on
+        if self.role == "follower":
+            if on:
+                self.planner.free_turning()
+        else:
+            self.planner.wide_arcs = on
 
     def follower_lag(self, own: State, followers) -> float:
         """The largest distance of a direct follower (``followers``: id -> State, only
@@ -213,11 +227,16 @@ class Agent:
         return Command(tr, tl, State(own.x, own.y, own.theta, 0.0, 0.0), 0.0, 0.0, False)
 
     def step(self, t: float, own: State, leader: State | None = None,
-             obstacles=None, neighbours=None, followers=None) -> Command:
+             obstacles=None, neighbours=None, followers=None, frame=None) -> Command:
         """One control tick at time t.  A follower given ``leader=None`` (lost or stale)
         brings its reference to a controlled stop and rejoins once a leader is given.  A leader
         given ``followers`` (id -> State of its direct followers that are running) waits for
-        one that fell behind its slot (formation.core.planner WAIT_FROM)."""
+        one that fell behind its slot (formation.core.planner WAIT_FROM).  ``frame``: the
+        (heading, turn rate) our slot's l-psi offset turns with, our leader's ``frame_out``
+        (None: the leader's own heading, eq. 22); with ``chain_frame`` the frame we used is
+        kept in ``frame_out`` for our own followers, so a chain's slots all turn with its
+        root leader (string stability: a follower's own heading swings never reach the
+        slots behind it)."""
         dt = 0.0 if self.last_t is None else max(0.0, t - self.last_t)
         self.last_t = t
         if self.halted is None:
@@ -244,7 +263,11 @@ class Agent:
                 xr, yr, thr, vr, wr = planner.hold(dt)
                 done = False
             else:
-                xr, yr, thr, vr, wr = planner.step(leader, obstacles, neighbours, dt)
+                if frame is None:
+                    frame = (leader.theta, leader.w)
+                if self.chain_frame:
+                    self.frame_out = frame
+                xr, yr, thr, vr, wr = planner.step(leader, obstacles, neighbours, dt, frame)
                 sx, sy = planner.slot_xy
                 done = (abs(v) < REST_SPEED and abs(w) < REST_SPEED
                         and abs(leader.v) < REST_SPEED

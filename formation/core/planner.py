@@ -55,6 +55,7 @@ PROGRESS_WINDOW = 15.0   # s of driving without PROGRESS_GAIN toward the goal: a
 PROGRESS_GAIN = 0.5      # m
 GIVE_UP_WINDOW = 60.0    # s the guide may go without PROGRESS_GAIN along it
 LOOK_AHEAD = 1.5         # m, carrot distance down the guide
+ARC_SPARE = 3.0          # free-space arcs (wide_arcs): radius at least this times the reach
 
 
 class LeaderPlanner:
@@ -73,6 +74,7 @@ class LeaderPlanner:
         self.cfg = cfg
         self.clearance = clearance
         self.reach = reach
+        self.wide_arcs = False    # free-space arcs of at least ARC_SPARE x reach (_wide_arc)
         self.follower_speed = follower_speed
         self.body, self.robot_margin = body, robot_margin     # for the other robots
         self.angular_accel = ANGULAR_ACCEL
@@ -210,6 +212,24 @@ class LeaderPlanner:
         scale = c["max_speed"] / max(norm, 1.0)
         return fx * scale, fy * scale
 
+    def _wide_arc(self, w_des: float, dist: float, off: float) -> float:
+        """With ``wide_arcs`` (a formation whose chains all turn with this leader's frame,
+        Agent.use_chain_frame), in free space turn on arcs of radius v / w at least
+        ARC_SPARE times the formation's reach, or the widest arc that still curves onto
+        the goal (1 m short of it) if that is less: on a tighter arc a slot far behind
+        swings across the turn faster than its robot can turn after it, and one on the
+        inner side beyond the arc's centre would have to move backwards, which a
+        follower's reference never does."""
+        if not self.wide_arcs or self.reach <= 0.0:
+            return w_des
+        r = self.reach * ARC_SPARE
+        if off > 1e-3:                    # no wider than still curves onto the goal
+            r = min(r, (dist - 1.0) / (2.0 * off))
+        if r <= 1.0:
+            return w_des
+        w_arc = self.v / r
+        return min(w_arc, max(-w_arc, w_des))
+
     def step(self, obstacles, dt: float, neighbours=None, lag: float = 0.0):
         """Advance the reference by dt; returns (x, y, theta, v, w).
 
@@ -258,6 +278,7 @@ class LeaderPlanner:
                                         - self.theta)))
                 if off > 1e-3:
                     v_des = min(v_des, w_max * dist / (2.0 * off))
+                w_des = self._wide_arc(w_des, dist, off)
         dv = c["max_accel"] * dt
         dw = self.angular_accel * dt
         self.v += min(dv, max(-dv, v_des - self.v))

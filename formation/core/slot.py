@@ -229,19 +229,25 @@ class FollowerPlanner:
         self.siblings: list = []     # (l, psi) of every direct follower of our leader (set_siblings)
         self._sibling_reach = separation
 
+    def free_turning(self) -> None:
+        """Turn like a follower no other robot's slot turns with (Agent.use_chain_frame)."""
+        self.reach = 0.0
+        self.angular_accel = ANGULAR_ACCEL
+
     def set_siblings(self, siblings) -> None:
         """(l, psi) of every direct follower of our leader, this one included."""
         self.siblings = list(siblings)
         self._sibling_reach = max([self.l] + [l for l, _ in self.siblings])
 
-    def _unsafe(self, leader, sx, sy, obstacles) -> bool:
+    def _unsafe(self, leader, sx, sy, obstacles, frame_heading: float) -> bool:
         """A slot of the sibling group (this follower's and its leader's other direct
         followers', ``siblings``), at the leader's pose now or CONTRACT_AHEAD s ahead,
         lies within body + margin of a static disc (the barrier keeps a follower out of
         it), or the disc's body cuts the straight way to it from the leader; or a disc
         cuts the way from this follower to its own slot (it is behind the disc).  The
         siblings evaluate the same condition, so the group contracts together and each
-        takes its place in the column from the side it is on."""
+        takes its place in the column from the side it is on.  ``frame_heading``: what
+        the slots' l-psi offsets turn with (``slot_motion``)."""
         if not obstacles:
             return False
         need, body = self.body + self.margin, self.body
@@ -260,18 +266,18 @@ class FollowerPlanner:
                 return True
         for px, py in ((lx, ly), (ax, ay)) if ahead > 0.05 else ((lx, ly),):
             for l, psi in self.siblings or ((self.l, self.psi),):
-                qx, qy = slot_point(px, py, th, l, psi, self.d)
+                qx, qy = slot_point(px, py, frame_heading, l, psi, self.d)
                 for cx, cy, ro in rows:
                     if (math.hypot(qx - cx, qy - cy) < ro + need
                             or segment_gap(px, py, qx, qy, cx, cy) < ro + body):
                         return True
         return False
 
-    def _contracted(self, leader, motion, obstacles, dt: float):
+    def _contracted(self, leader, motion, obstacles, dt: float, frame_heading: float):
         """The commanded slot motion: eq. (22)'s blended toward the column place."""
         self.trail.add(leader.x, leader.y)
         sx, sy, vx, vy, rate = motion
-        if self._unsafe(leader, sx, sy, obstacles):
+        if self._unsafe(leader, sx, sy, obstacles, frame_heading):
             self.contract = min(1.0, self.contract + CONTRACT_RATE * dt)
         else:
             self.contract = max(0.0, self.contract - EXPAND_RATE * dt)
@@ -284,24 +290,27 @@ class FollowerPlanner:
         b = 1.0 - a
         return (b * sx + a * cx, b * sy + a * cy, b * vx + a * cvx, b * vy + a * cvy, b * rate)
 
-    def slot_motion(self, leader) -> tuple[float, float, float, float, float]:
+    def slot_motion(self, leader, frame=None) -> tuple[float, float, float, float, float]:
         """Slot position (eq. 22), its velocity, and the rotation rate of that velocity.
 
-        Velocity: eq. (22) differentiated along the leader's unicycle motion.  Rotation
-        rate (heading feed-forward): p'' = v w h_perp - w^2 r_slot, leader accelerations
-        neglected.
+        ``frame``: (heading, turn rate) the l-psi offset is turned by (the chain's root
+        leader's, see ``Agent.chain_frame``); None: the leader's own, as eq. (22) has it.
+        Velocity: eq. (22) differentiated, the leader moving as a unicycle and the offset
+        turning with the frame.  Rotation rate (heading feed-forward): p'' = v w h_perp
+        - w_f^2 r_slot, accelerations neglected.
         """
         th, v, w = leader.theta, leader.v, leader.w
+        fth, fw = (th, w) if frame is None else frame
         ct, st = math.cos(th), math.sin(th)
-        a = self.psi + th
-        rx = -self.d * ct + self.l * math.cos(a)      # slot offset from the leader
-        ry = -self.d * st + self.l * math.sin(a)
-        vx, vy = v * ct - w * ry, v * st + w * rx
+        a = self.psi + fth
+        rx = -self.d * math.cos(fth) + self.l * math.cos(a)      # slot offset from the leader
+        ry = -self.d * math.sin(fth) + self.l * math.sin(a)
+        vx, vy = v * ct - fw * ry, v * st + fw * rx
         sp2 = vx * vx + vy * vy
         rate = 0.0
         if sp2 >= 0.0025:
-            ax = -v * w * st - w * w * rx
-            ay = v * w * ct - w * w * ry
+            ax = -v * w * st - fw * fw * rx
+            ay = v * w * ct - fw * fw * ry
             rate = (vx * ay - vy * ax) / sp2
         return leader.x + rx, leader.y + ry, vx, vy, rate
 
@@ -335,22 +344,23 @@ class FollowerPlanner:
         """No usable leader pose: decelerate the reference to a controlled stop."""
         return self._advance(0.0, 0.0, dt)
 
-    def step(self, leader, obstacles, neighbours, dt: float):
+    def step(self, leader, obstacles, neighbours, dt: float, frame=None):
         """Advance the follower's reference by dt; returns (x, y, theta, v, w).
 
-        The slot of this tick is kept in ``self.slot_xy``."""
+        ``frame``: see ``slot_motion``.  The slot of this tick is kept in ``self.slot_xy``."""
         obstacles = obstacle_rows(obstacles)          # converted once for this tick
-        motion = self.slot_motion(leader)
+        motion = self.slot_motion(leader, frame)
+        rest_heading = leader.theta if frame is None else frame[0]
         self.nominal_xy = motion[:2]
         if self.column is not None:
-            motion = self._contracted(leader, motion, obstacles, dt)
+            motion = self._contracted(leader, motion, obstacles, dt, rest_heading)
         self.slot_xy = motion[:2]
         ux, uy = self.desired_velocity(motion, obstacles, neighbours)
         if (abs(leader.v) < REST and abs(leader.w) < REST and not self.filtered
                 and math.hypot(motion[0] - self.x, motion[1] - self.y) < ALIGN_RADIUS):
-            # at rest in the slot: take the leader's heading (the formation at rest), which
-            # places this robot's own followers' slots where the formation has them
-            err = wrap(leader.theta - self.theta)
+            # at rest in the slot: take the leader's (or the chain frame's) heading, the
+            # formation at rest, which places our own followers' slots where it has them
+            err = wrap(rest_heading - self.theta)
             return self._advance(0.0, self._turn(err), dt)
         speed = math.hypot(ux, uy)
         ct, st = math.cos(self.theta), math.sin(self.theta)
