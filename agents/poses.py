@@ -47,25 +47,31 @@ _MODES = frozenset(MODES)
 _new = object.__new__
 
 
-def own_pose(rid: int, seq: int, stamp: float, own: State, mode: str) -> Pose:
-    """``Pose(rid, seq, stamp, own..., mode)`` of our own tick: the values the robot built
-    from its checked state pass the constructor's limits in one chain of comparisons (NaN
-    fails them) and are not validated field by field again; anything else goes through the
-    constructor, which raises what it would."""
+def own_pose(rid: int, seq: int, stamp: float, own: State, mode: str,
+             frame: tuple[float, float] | None = None) -> Pose:
+    """``Pose(rid, seq, stamp, own..., mode, *frame)`` of our own tick (``frame``: the
+    Agent's ``frame_out``, None for our own heading and turn rate): the values the robot
+    built from its checked state pass the constructor's limits in one chain of comparisons
+    (NaN fails them) and are not validated field by field again; anything else goes
+    through the constructor, which raises what it would."""
     x, y, th, v, w = own.x, own.y, own.theta, own.v, own.w
+    fth, fom = (th, w) if frame is None else frame
     if (isinstance(x, float) and isinstance(y, float) and isinstance(th, float)
-            and isinstance(v, float) and isinstance(w, float)):
+            and isinstance(v, float) and isinstance(w, float)
+            and isinstance(fth, float) and isinstance(fom, float)):
         x, y, th, v, w = float(x), float(y), float(th), float(v), float(w)
+        fth, fom = float(fth), float(fom)
         if (type(rid) is int and 0 <= rid <= MAX_ROBOT_ID and type(seq) is int and 0 <= seq <= MAX_SEQ
                 and type(stamp) is float and 0.0 <= stamp <= MAX_TIME
                 and -MAX_POS <= x <= MAX_POS and -MAX_POS <= y <= MAX_POS
                 and -MAX_THETA <= th <= MAX_THETA and -MAX_V <= v <= MAX_V
-                and -MAX_W <= w <= MAX_W and type(mode) is str and mode in _MODES):
+                and -MAX_W <= w <= MAX_W and -MAX_THETA <= fth <= MAX_THETA
+                and -MAX_W <= fom <= MAX_W and type(mode) is str and mode in _MODES):
             p = _new(Pose)
             p.__dict__.update(robot_id=rid, seq=seq, stamp=stamp, x=x, y=y, theta=th, v=v, w=w,
-                              mode=mode)
+                              mode=mode, frame_theta=fth, frame_w=fom)
             return p
-    return Pose(rid, seq, stamp, x, y, th, v, w, mode)
+    return Pose(rid, seq, stamp, x, y, th, v, w, mode, fth, fom)
 
 
 def pose_on_key(key, payload) -> Pose:
@@ -226,8 +232,9 @@ class PoseExchange:
                 out[rid] = State(p.x, p.y, p.theta, p.v, p.w)
         return out
 
-    def publish(self, now: float, own: State, mode: str) -> None:
-        """Our pose (and ``mode``) at clock time ``now`` on our key, every NEAR_EVERY-th tick on our cell's
+    def publish(self, now: float, own: State, mode: str, frame=None) -> None:
+        """Our pose (``mode``, and ``frame``: the frame our followers turn their slots with,
+        None for our own heading) at clock time ``now`` on our key, every NEAR_EVERY-th tick on our cell's
         near key too; the subscriptions follow us."""
         # seq: the clock-grid tick index of the put (at least +1), so it stays monotone
         # across a restart of this process: a follower's leader estimate drops a seq not
@@ -237,7 +244,7 @@ class PoseExchange:
         if self.recording:
             self.pose_puts.append((self.seq, self.clock.now()))
         try:
-            payload = own_pose(self.rid, self.seq, now, own, mode).encode()
+            payload = own_pose(self.rid, self.seq, now, own, mode, frame).encode()
             self.pub_pose.put(payload)
         except Exception:
             self.counters["zenoh_errors"] += 1

@@ -147,7 +147,7 @@ class Robot:
             self.t0 = round((w.stamp - w.t) / self.T) * self.T
 
     def publish_pose(self, now: float, own: State) -> None:
-        self.exchange.publish(now, own, self.mode)
+        self.exchange.publish(now, own, self.mode, self.control.agent.frame_out)
 
     # --- the tick: read -> update -> write ----------------------------------------------
     def tick(self, k: int, deadline: float) -> None:
@@ -176,7 +176,7 @@ class Robot:
         self.output.torque(out.tau_right, out.tau_left)
         self.own.commanded(out.tau_right, out.tau_left, t)
         self.mode, self.reason = out.mode, out.reason
-        self.exchange.publish(now, own, self.mode)
+        self.publish_pose(now, own)
         self.recorder.row(k, t, own, out)
         self.report(k, now, leader, out)
 

@@ -41,6 +41,8 @@ def main() -> int:
         vel: bounded(pm.MAX_V)
         om: bounded(pm.MAX_W)
         mode: Literal[modes]
+        fth: bounded(pm.MAX_THETA)
+        fom: bounded(pm.MAX_W)
 
     p = Pose(robot_id=2, seq=12345, stamp=12.345, x=1.0, y=2.0, theta=0.5, v=0.4, w=0.1,
              mode="run")

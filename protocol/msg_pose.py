@@ -22,9 +22,15 @@ class Pose(_Message):
     v: float
     w: float
     mode: str
+    # the frame this robot's followers turn their slots with (formation.core.agent
+    # Agent.step ``frame``): on the wire in every pose; None here means the robot's own
+    # heading and turn rate (a leader's, or a follower's that hands no frame on)
+    frame_theta: float | None = None
+    frame_w: float | None = None
 
     KIND: ClassVar[str] = "pose"
-    _fields: ClassVar[frozenset[str]] = frozenset({"id", "x", "y", "th", "vel", "om", "mode"})
+    _fields: ClassVar[frozenset[str]] = frozenset({"id", "x", "y", "th", "vel", "om", "mode",
+                                                          "fth", "fom"})
 
     def __post_init__(self) -> None:
         self._check_header()
@@ -36,20 +42,33 @@ class Pose(_Message):
         s(self, "v", _float("vel", self.v, -MAX_V, MAX_V))
         s(self, "w", _float("om", self.w, -MAX_W, MAX_W))
         s(self, "mode", _mode(self.mode))
+        fth, fom = self.frame_theta, self.frame_w
+        s(self, "frame_theta",
+          self.theta if fth is None else _float("fth", fth, -MAX_THETA, MAX_THETA))
+        s(self, "frame_w", self.w if fom is None else _float("fom", fom, -MAX_W, MAX_W))
 
     def _body(self) -> dict:
         return {"id": self.robot_id, "x": self.x, "y": self.y, "th": self.theta,
-                "vel": self.v, "om": self.w, "mode": self.mode}
+                "vel": self.v, "om": self.w, "mode": self.mode,
+                "fth": self.frame_theta, "fom": self.frame_w}
 
     @classmethod
     def _from(cls, d: dict) -> "Pose":
         return cls(robot_id=d["id"], seq=d["seq"], stamp=d["ts"], x=d["x"], y=d["y"],
-                   theta=d["th"], v=d["vel"], w=d["om"], mode=d["mode"])
+                   theta=d["th"], v=d["vel"], w=d["om"], mode=d["mode"],
+                   # checked here: nil on the wire is no frame, not "our own heading"
+                   frame_theta=_float("fth", d["fth"], -MAX_THETA, MAX_THETA),
+                   frame_w=_float("fom", d["fom"], -MAX_W, MAX_W))
 
     @property
     def state(self) -> tuple[float, float, float, float, float]:
         """(x, y, theta, v, w), e.g. ``State(*pose.state)``."""
         return (self.x, self.y, self.theta, self.v, self.w)
+
+    @property
+    def frame(self) -> tuple[float, float]:
+        """(heading, turn rate) of the frame this robot's followers turn their slots with."""
+        return (self.frame_theta, self.frame_w)
 
     @classmethod
     def decode(cls, data: Any) -> "Pose":
@@ -67,7 +86,7 @@ class Pose(_Message):
                         and type(d["v"]) is int and d["k"] == "pose":
                     rid, seq, ts = d["id"], d["seq"], d["ts"]
                     x, y, th, vel, om = d["x"], d["y"], d["th"], d["vel"], d["om"]
-                    mode = d["mode"]
+                    mode, fth, fom = d["mode"], d["fth"], d["fom"]
                     if (type(rid) is int and 0 <= rid <= MAX_ROBOT_ID
                             and type(seq) is int and 0 <= seq <= MAX_SEQ
                             and type(ts) is float and 0.0 <= ts <= MAX_TIME
@@ -76,10 +95,13 @@ class Pose(_Message):
                             and type(th) is float and -MAX_THETA <= th <= MAX_THETA
                             and type(vel) is float and -MAX_V <= vel <= MAX_V
                             and type(om) is float and -MAX_W <= om <= MAX_W
+                            and type(fth) is float and -MAX_THETA <= fth <= MAX_THETA
+                            and type(fom) is float and -MAX_W <= fom <= MAX_W
                             and type(mode) is str and mode in _MODE_SET):
                         p = _new(cls)
                         p.__dict__.update(robot_id=rid, seq=seq, stamp=ts, x=x, y=y, theta=th,
-                                          v=vel, w=om, mode=mode)
+                                          v=vel, w=om, mode=mode, frame_theta=fth,
+                                          frame_w=fom)
                         return p
         except Exception:                 # the general path below says what is wrong
             pass

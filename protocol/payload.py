@@ -33,7 +33,8 @@ MAX_LOOP_TIME = 1.0e4  # s (jitter, exec time)
 
 MODES = ("arming", "run", "hold", "stopping", "stopped", "done", "fault", "overload", "halted")
 _MODE_SET = frozenset(MODES)
-_POSE_KEYS = frozenset({"v", "k", "seq", "ts", "id", "x", "y", "th", "vel", "om", "mode"})
+_POSE_KEYS = frozenset({"v", "k", "seq", "ts", "id", "x", "y", "th", "vel", "om", "mode",
+                        "fth", "fom"})
 _unpackb = msgpack.unpackb
 _new = object.__new__
 try:                                      # a Zenoh sample's payload (not a dependency here)

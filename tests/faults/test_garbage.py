@@ -20,7 +20,7 @@ N = 25                      # copies of each bad input
 
 def _pose_dict(**kw):
     d = {"v": 1, "k": "pose", "seq": 1, "ts": 1.0, "id": 1, "x": 0.0, "y": 0.0, "th": 0.0,
-         "vel": 0.0, "om": 0.0, "mode": "run"}
+         "vel": 0.0, "om": 0.0, "mode": "run", "fth": 0.0, "fom": 0.0}
     d.update(kw)
     return d
 

@@ -187,10 +187,52 @@ def _pose_dict(**over):
     (_pose_dict(ts=-1.0), "out_of_range"),
     (_pose_dict(id=2**31), "out_of_range"),
     (_pose_dict(x="1.0"), "bad_schema"),
+    (_pose_dict(fth=math.nan), "not_finite"),
+    (_pose_dict(fom=-math.inf), "not_finite"),
+    (_pose_dict(fth=2e4), "out_of_range"),
+    (_pose_dict(fom=-2e4), "out_of_range"),
+    (_pose_dict(fth=None), "bad_schema"),
+    (_pose_dict(fom="0.1"), "bad_schema"),
+    (_pose_dict(fth=1.0, extra=1), "bad_schema"),
 ])
 def test_specific_rejections(data, kind):
     with pytest.raises(ProtocolError) as e:
         m.Pose.decode(data)
+    assert e.value.kind == kind
+
+
+def test_pose_frame_round_trip_and_default():
+    p = m.Pose(2, 5, 1.5, 1.0, 2.0, 0.5, 0.3, 0.1, "run", frame_theta=-2.5, frame_w=0.25)
+    d = msgpack.unpackb(p.encode(), raw=False)
+    from protocol.payload import _POSE_KEYS       # the fast path's key set: the schema's
+    assert (d["fth"], d["fom"]) == (-2.5, 0.25) and set(d) == _POSE_KEYS
+    assert _POSE_KEYS == m.Pose._fields | {"v", "k", "seq", "ts"}
+    q = m.Pose.decode(p.encode())
+    assert q == p and q.frame == (-2.5, 0.25) and type(q.frame_w) is float
+    # ints on the wire go the general path and come out as floats, like th / om
+    d.update(fth=1, fom=0)
+    r = m.Pose.decode(msgpack.packb(d))
+    assert r.frame == (1.0, 0.0) and all(type(x) is float for x in r.frame)
+    # no frame given: the robot's own heading and turn rate
+    assert m.Pose(2, 5, 1.5, 1.0, 2.0, 0.5, 0.3, 0.1, "run").frame == (0.5, 0.1)
+
+
+@pytest.mark.parametrize("key", ["fth", "fom"])
+def test_pose_without_a_frame_key_rejected(key):
+    d = msgpack.unpackb(m.Pose(0, 1, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, "run").encode(), raw=False)
+    del d[key]
+    with pytest.raises(ProtocolError) as e:
+        m.Pose.decode(msgpack.packb(d))
+    assert e.value.kind == "bad_schema" and key in str(e.value)
+
+
+@pytest.mark.parametrize("field, value, kind", [
+    ("frame_theta", math.nan, "not_finite"), ("frame_w", math.inf, "not_finite"),
+    ("frame_theta", 1e5, "out_of_range"), ("frame_w", 1e5, "out_of_range"),
+    ("frame_theta", "0", "bad_schema")])
+def test_pose_frame_checked_when_built(field, value, kind):
+    with pytest.raises(ProtocolError) as e:
+        m.Pose(0, 1, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, "run", **{field: value})
     assert e.value.kind == kind
 
 

@@ -28,18 +28,19 @@ def test_own_pose_encodes_as_the_constructor_and_refuses_what_it_refuses():
     rng = random.Random(14)
     seen = set()
     for i in range(6000):
-        vals = [rng.choice(EDGE) if rng.random() < 0.15 else rng.uniform(-10, 10) for _ in range(5)]
+        n = 7 if rng.random() < 0.5 else 5            # with a frame (fth, fom) or without
+        vals = [rng.choice(EDGE) if rng.random() < 0.15 else rng.uniform(-10, 10) for _ in range(n)]
         if rng.random() < 0.1:
-            vals[rng.randrange(5)] = np.float64(vals[0])
+            vals[rng.randrange(n)] = np.float64(vals[0])
         if rng.random() < 0.05:
-            vals[rng.randrange(5)] = rng.choice((3, True, "1.0", None))
+            vals[rng.randrange(n)] = rng.choice((3, True, "1.0", None))
         rid = rng.choice((0, 2, 27, -1, 2**31, True, 2.0)) if rng.random() < 0.1 else 2
         seq = rng.choice((0, -1, 2**64, 7.0)) if rng.random() < 0.05 else rng.randrange(10**9)
         stamp = rng.choice((0.0, -1.0, 1e11, 5, float("nan"))) if rng.random() < 0.05 else rng.uniform(0, 1e4)
         mode = rng.choice(MODES + ("bogus", 3)) if rng.random() < 0.2 else "run"
-        own = State(*vals)
-        want = outcome(lambda: Pose(rid, seq, stamp, *vals, mode))
-        got = outcome(lambda: own_pose(rid, seq, stamp, own, mode))
+        own, frame = State(*vals[:5]), (tuple(vals[5:]) or None)
+        want = outcome(lambda: Pose(rid, seq, stamp, *vals[:5], mode, *vals[5:]))
+        got = outcome(lambda: own_pose(rid, seq, stamp, own, mode, frame))
         assert got == want, (rid, seq, stamp, vals, mode)
         seen.add(want[0] if want[0] == "ok" else want[1])
     assert seen >= {"ok", "out_of_range", "not_finite", "bad_schema"}
@@ -50,3 +51,7 @@ def test_own_pose_is_a_plain_pose():
     assert p == Pose(3, 9, 1.25, 1.0, 2.0, 0.5, 0.1, -0.2, "hold")
     assert type(p.y) is float and p.state == (1.0, 2.0, 0.5, 0.1, -0.2)
     assert Pose.decode(p.encode()) == p and not math.isnan(p.x)
+    assert p.frame == (0.5, -0.2)
+    f = own_pose(3, 9, 1.25, State(1.0, 2.0, 0.5, 0.1, -0.2), "run", (np.float64(-3.0), 0.4))
+    assert f == Pose(3, 9, 1.25, 1.0, 2.0, 0.5, 0.1, -0.2, "run", -3.0, 0.4)
+    assert type(f.frame_theta) is float and Pose.decode(f.encode()).frame == (-3.0, 0.4)

@@ -260,7 +260,7 @@ def test_leader_input_says_why_there_is_no_leader():
     watch.alive = False
     assert li.read(later, later, 0.0, T).why == "leader lost (liveliness)"
     assert c["leader_missing"] == 3
-    assert LeaderInput(SCN, 1, Rejects("t"), c).read(0.0, 0.0, 0.0, T) == (None, "", None)
+    assert LeaderInput(SCN, 1, Rejects("t"), c).read(0.0, 0.0, 0.0, T) == (None, "", None, None)
 
 
 # --- control (the core's step) --------------------------------------------------------------
