@@ -50,6 +50,15 @@ def slot_positions(x: Any, y: Any, theta: Any, separation: float, bearing: float
 
 
 def formation_errors(scn: Scenario, grid: Grid) -> dict[int, np.ndarray]:
+    """Follower id -> (T,) distance to its slot as the team's slots turn: in the chain frame
+    (``frame_errors``; [follower] chain_frame, the default) or link by link (``link_errors``).
+    The two are the same for a follower of the root leader."""
+    if scn.follower.get("chain_frame", True):
+        return frame_errors(scn, grid)
+    return link_errors(scn, grid)
+
+
+def link_errors(scn: Scenario, grid: Grid) -> dict[int, np.ndarray]:
     """Follower id -> (T,) distance from the follower to its eq.-(22) slot, computed from its
     leader's TRUE pose at the same tick (chains: the leader is ``spec.leader``)."""
     followers = [s for s in scn.robots if s.role == "follower"]
@@ -80,7 +89,7 @@ def chain_roots(scn: Scenario) -> dict[int, int]:
 def frame_errors(scn: Scenario, grid: Grid) -> dict[int, np.ndarray]:
     """Follower id -> (T,) distance to its slot in the chain frame (Agent.use_chain_frame):
     eq. (22) from its leader's TRUE position, the l-psi offset turned by the chain's root
-    leader's TRUE heading.  A follower of the root leader: ``formation_errors``."""
+    leader's TRUE heading.  A follower of the root leader: ``link_errors``."""
     followers = [s for s in scn.robots if s.role == "follower"]
     if not followers:
         return {}

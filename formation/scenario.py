@@ -85,6 +85,9 @@ SECTIONS: dict[str, dict[str, tuple[str, Any]]] = {
         "max_accel": ("float+", 1.0),
         "staleness_limit": ("float+", 0.5),    # s: older leader pose -> controlled stop
         "prediction": ("bool", True),          # predict the leader's pose to "now"
+        # a chain's slots turn with its root leader's heading (Agent.use_chain_frame: string
+        # stable); false: each slot with its own leader's heading, eq. 22 link by link
+        "chain_frame": ("bool", True),
     },
     "zenoh": {
         "router": ("bool", False),             # launch starts a Zenoh router; all connect to it

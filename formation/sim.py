@@ -13,8 +13,8 @@ from then on brakes the wheels (formation.core.dynamics.watchdog_brake), as the 
 process's axes do.  With ``skip`` every follower hears its leader through a
 LeaderEstimate (staleness, prediction), so a frozen leader's followers stop as they do
 in the processes.  ``configure(agent)`` (optional) adjusts each Agent before the run,
-e.g. ``Agent.use_chain_frame``: each follower is then handed its leader's ``frame_out``
-of the same tick directly (the processes have no such field in the pose yet).
+e.g. ``Agent.use_chain_frame``.  Each follower is handed its leader's ``frame_out`` of
+the same tick (the processes: the leader pose's frame, predicted to the tick).
 """
 from __future__ import annotations
 

@@ -166,6 +166,7 @@ class Agent:
                 agent.planner.set_siblings([(r.separation, r.bearing) for r in scn.robots
                                             if r.role == "follower" and r.leader == spec.leader])
             agent.follower_columns = {f: cols[f] for f in agent.follower_slots}
+        agent.use_chain_frame(bool(scn.follower.get("chain_frame", True)))
         return agent
 
     def use_chain_frame(self, on: bool = True) -> None:

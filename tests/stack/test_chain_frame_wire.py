@@ -31,10 +31,10 @@ FAR = propagated([[40.0, 40.0]], [1.0], [[0.0, 0.0]], 0.0)
 
 
 def control(rid: int, chain: bool) -> Control:
-    ctl = Control(SCN, rid, RobotParams.nominal(SCN), RATE, counters())
-    if chain:
-        ctl.use_chain_frame(True)
-    return ctl
+    """Robot ``rid``'s Control, the chain frame as the scenario says ([follower] chain_frame,
+    on by default)."""
+    scn = SCN.override(follower={"chain_frame": chain})
+    return Control(scn, rid, RobotParams.nominal(scn), RATE, counters())
 
 
 def spy_step(ctl: Control) -> list:
@@ -120,3 +120,4 @@ def test_a_core_rebuilt_in_the_run_keeps_the_chain_frame():
     ctl.join_at((1.0, 2.0, 0.3))
     assert not ctl.agent.chain_frame
     assert not control(4, chain=False).agent.chain_frame
+    assert Control(SCN, 4, RobotParams.nominal(SCN), RATE, counters()).agent.chain_frame
