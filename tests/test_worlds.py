@@ -69,6 +69,14 @@ def test_column_queue_world_succeeds(family, seed):
     _succeeds(family, seed)
 
 
+# the field stopped where the straight way to the goal was open to the formation but
+# within its influence of the discs round it; the guide handed back there and the field
+# fell into the same minimum again (clutter-39, clutter-42, team-6)
+@pytest.mark.parametrize("family,seed", [("clutter", 39), ("clutter", 42), ("team", 6)])
+def test_field_minimum_on_an_open_way_world_succeeds(family, seed):
+    _succeeds(family, seed)
+
+
 def _succeeds(family, seed):
     scn = worlds.world(family, seed)
     r = sim.run(scn)

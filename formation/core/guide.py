@@ -103,15 +103,16 @@ class NavigationField:
         self._moves = moves
         return cost
 
-    def open_to_goal(self, x: float, y: float) -> bool:
-        """The straight way from (x, y) to the goal keeps ``wide`` from every disc: the
-        whole formation can take it, the potential field can finish from here."""
+    def open_to_goal(self, x: float, y: float, keep: float | None = None) -> bool:
+        """The straight way from (x, y) to the goal keeps ``keep`` (default ``wide``:
+        the whole formation can take it) from every disc surface."""
+        keep = self.wide if keep is None else keep
         gx, gy = self.goal
         dx, dy = gx - x, gy - y
         L2 = dx * dx + dy * dy
         for cx, cy, r in self.discs:
             u = 0.0 if L2 < 1e-12 else min(1.0, max(0.0, ((cx - x) * dx + (cy - y) * dy) / L2))
-            if math.hypot(x + u * dx - cx, y + u * dy - cy) - r < self.wide:
+            if math.hypot(x + u * dx - cx, y + u * dy - cy) - r < keep:
                 return False
         return True
 

@@ -30,12 +30,17 @@ reference like a unicycle; the result is the leader's reference (x, y, theta, v,
   (formation.core.guide: a navigation function over the static obstacles, made with
   the planner) toward a carrot LOOK_AHEAD down it, the moving obstacles still repelling
   it and a barrier filter (formation.core.slot) keeping it off the static ones, until
-  the straight way to the goal is open to the whole formation (the field finishes); if the
-  goal cannot be reached, or the guide makes no progress for GIVE_UP_WINDOW s, the
-  leader stops where it is
-  and ``outcome`` says ``no_progress`` (an honest stop, not a wander until the time
-  runs out).  A field that makes progress is never overridden, so the paper's scenes
-  run the paper's planner.
+  it is nearer the goal (in cost-to-go) than the best the field reached, by
+  PROGRESS_GAIN, and the straight way to the goal is beyond the field's influence of
+  every known disc: then the field finishes.  Not as soon as the way is open to the
+  formation: discs beside an open way can still hold the field (repulsion within
+  ``influence`` beats the attraction), and handing back there drops the leader into
+  the minimum it just left, round and round; past the field's best, every escape ends
+  nearer the goal than the last.  If the goal cannot be reached, or the guide makes no
+  progress for GIVE_UP_WINDOW s, the leader stops where it is and ``outcome`` says
+  ``no_progress`` (an honest stop, not a wander until the time runs out).  A field
+  that makes progress is never overridden, so the paper's scenes run the paper's
+  planner.
 """
 from __future__ import annotations
 
@@ -89,6 +94,7 @@ class LeaderPlanner:
         self.mode = "field"       # "field" -> "guide" (local minimum) -> "stopped"
         self._best = math.inf
         self._since = 0.0         # s of driving since the last PROGRESS_GAIN
+        self._handback = math.inf  # cost-to-go the guide must pass to hand back (_progress)
         self._repelled = False    # an obstacle was within the field's influence (field)
 
     def set_guide(self, guide) -> None:
@@ -106,12 +112,13 @@ class LeaderPlanner:
         """Progress monitor: field -> guide -> stopped."""
         if self.arrived or self.mode == "stopped" or waiting:
             return
-        if self.mode == "guide" and self.guide.open_to_goal(self.x, self.y):
-            self.mode, self._since = "field", 0.0    # the field finishes (formation-aware,
-        if self.guide is not None:                   # as the paper); cost-to-go: a detour
-            d = self.guide.value(self.x, self.y)     # round a disc is progress
+        if self.guide is not None:                   # cost-to-go: a detour round a disc
+            d = self.guide.value(self.x, self.y)     # is progress
         else:
             d = math.hypot(self.gx - self.x, self.gy - self.y)
+        if (self.mode == "guide" and d < self._handback      # the field finishes only
+                and self.guide.open_to_goal(self.x, self.y, self._field_reach())):
+            self.mode, self._since = "field", 0.0        # where no known disc holds it
         if d < self._best - PROGRESS_GAIN:
             self._best, self._since = d, 0.0
             return
@@ -122,11 +129,19 @@ class LeaderPlanner:
         if self.mode == "field" and self.guide is not None:
             self.mode, self._since = "guide", 0.0
             self.escapes += 1
+            self._handback = self._best - PROGRESS_GAIN
             self._best = self.guide.value(self.x, self.y)
         elif self.mode == "field" and not self.guide_missing:
             self._since = 0.0        # no guide was set: the field alone, as the paper
         else:
             self.mode = "stopped"
+
+    def _field_reach(self) -> float:
+        """Distance from a disc surface within which the field feels the disc: a minimum
+        of the field can lie on a straight way that is open to the formation (discs
+        beside it repel more than the goal attracts), so the guide hands back only
+        where the way keeps this far from every disc."""
+        return self.clearance + self.cfg["influence"]
 
     def reset_to(self, own) -> None:
         """The reference restarts at the robot's own state (Agent.resume), its speeds

@@ -106,3 +106,49 @@ def test_leader_of_a_wide_formation_curves_onto_its_goal_without_a_loop():
         assert p.arrived, goal
         assert turned < 2 * abs(math.atan2(goal[1], goal[0])) + 0.15, (goal, turned)
 
+
+
+# clutter-39 of formation.worlds (seed 39): the field stops at (3.0, 21.7) where the
+# straight way to the goal is open to the whole formation but within the field's
+# influence of three discs round it
+CLUTTER_39 = [(-3.46495, 6.206512, 0.516254), (2.436578, 10.62844, 1.153949),
+              (4.995743, 24.754321, 0.875694), (-4.460532, 18.912484, 0.891883),
+              (0.456707, 17.627081, 1.024821), (-4.11658, 12.802661, 1.264151),
+              (-0.603617, 22.795647, 0.605262)]
+
+
+def _guided(start, goal, discs, lateral, body=0.2, margin=0.3):
+    from formation.core.guide import NavigationField
+    p = LeaderPlanner(start, goal, CFG, clearance=body + lateral,
+                      reach=math.hypot(lateral, lateral))
+    p.set_guide(NavigationField(start[:2], goal, discs, narrow=body + margin + 0.1,
+                                wide=body + lateral + margin))
+    return p
+
+
+def test_guide_does_not_hand_back_to_a_field_that_stalls_on_an_open_way():
+    """A local minimum of the field can lie where the straight way to the goal is open to
+    the formation (discs beside it, within the field's influence): handing back there puts
+    the leader straight back into the minimum, and it loops between field and guide."""
+    p = _guided((0.0, 0.0, 1.569339), (0.039653, 27.210827), CLUTTER_39, math.sqrt(2))
+    obs = obstacles(*CLUTTER_39)
+    modes = []
+    for _ in range(int(183.3 / 0.01)):
+        p.step(obs, 0.01)
+        if not modes or modes[-1][0] != p.mode:
+            modes.append((p.mode, p.guide.value(p.x, p.y)))
+        if p.arrived:
+            break
+    assert p.arrived and p.escapes == 1, modes
+    # every hand-back to the field lies past where the field stalled
+    backs = [c for (m, c), (m0, _) in zip(modes[1:], modes) if m == "field" and m0 == "guide"]
+    assert all(c < modes[1][1] for c in backs), modes
+
+
+def test_open_to_goal_with_the_field_influence():
+    from formation.core.guide import NavigationField
+    nav = NavigationField((0.0, 0.0), (0.0, 20.0), [(-3.2, 10.0, 1.0), (3.2, 10.0, 1.0)],
+                          narrow=0.6, wide=1.9)
+    assert nav.open_to_goal(0.0, 0.0)                       # 2.2 m from both surfaces
+    assert not nav.open_to_goal(0.0, 0.0, keep=1.6 + 2.5)   # within the field's reach
+    assert nav.open_to_goal(0.0, 12.0 + 4.2, keep=4.1)      # past the pair
