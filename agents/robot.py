@@ -36,7 +36,6 @@ import argparse
 import copy
 import gc
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -407,15 +406,7 @@ def run(args) -> int:
     try:
         robot.warm_up()
         if robot.arm_and_wait_start():
-            if os.environ.get("FORMATION_PROFILE"):         # developer aid: cProfile the loop
-                import cProfile                             # (CPU time of the loop's thread)
-                prof = cProfile.Profile(time.thread_time)
-                try:
-                    prof.runcall(robot.run)
-                finally:
-                    prof.dump_stats(f"{os.environ['FORMATION_PROFILE']}.robot{args.id}")
-            else:
-                robot.run()
+            runtime.run_loop(robot.run, f"robot{args.id}")
         if robot.exit_reason == "fault":
             runtime.log(prog, f"fault: {robot.reason}")
             rc = 1

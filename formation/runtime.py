@@ -235,6 +235,22 @@ def atomic_save_npz(path: Path, **arrays) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def run_loop(run, name: str) -> None:
+    """``run()``, the process's loop; with FORMATION_PROFILE=PREFIX (a developer aid) under
+    cProfile on the loop thread's CPU time, the stats written to PREFIX.name."""
+    prefix = os.environ.get("FORMATION_PROFILE")
+    if not prefix:
+        run()
+        return
+    import cProfile
+    import time
+    prof = cProfile.Profile(time.thread_time)
+    try:
+        prof.runcall(run)
+    finally:
+        prof.dump_stats(f"{prefix}.{name}")
+
+
 def ready_line(what: str) -> None:
     """One line on stdout the launcher (and tests) may wait for."""
     print(f"READY {what}", flush=True)

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import select
 import sys
 import time
@@ -308,15 +307,7 @@ def run(args) -> int:
     if args.resume and not checkpoint.restore(proc):
         runtime.log("plant", "--resume: no usable checkpoint, starting afresh")
     try:
-        if os.environ.get("FORMATION_PROFILE"):         # developer aid, as agents/robot.py's
-            import cProfile                             # (CPU time of the loop's thread)
-            prof = cProfile.Profile(time.thread_time)
-            try:
-                prof.runcall(proc.run)
-            finally:
-                prof.dump_stats(f"{os.environ['FORMATION_PROFILE']}.plant")
-        else:
-            proc.run()
+        runtime.run_loop(proc.run, "plant")
     finally:
         proc.shutdown()
         try:
