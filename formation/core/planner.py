@@ -8,13 +8,14 @@ reference like a unicycle; the result is the leader's reference (x, y, theta, v,
   (inflated) body surfaces, multiplied by the GNRON factor (rho_g / rho_0)^2 when the
   goal is nearer than rho_0, so the goal stays reachable beside an obstacle;
 * a moving obstacle repels from where it will be at the time of closest approach
-  (within a 3 s horizon);
+  (within a 3 s horizon) to a leader that goes on at its cruise speed;
 * vortex (De Luca & Oriolo): the repulsive force rotated by 90 degrees, in one rotation
   sense that is chosen when the robot enters the influence of an obstacle cluster and
   held until it has left all of them -- so the robot walks round a wall instead of
   stalling in the local minimum in front of it;
 * eq. (11): v = k_p (u . heading), w = k_theta (atan2(u) - theta), clipped to the
-  speed and turn-rate limits and rate-limited (max_accel, angular acceleration);
+  speed and turn-rate limits and rate-limited (max_accel; the turn rate by its angular
+  acceleration and a bounded jerk, formation.core.ramp);
 * heading for the goal in free space (and within 1 m of it anywhere), the speed is no
   more than lets the turn-rate limit curve onto the goal on one arc, so a leader whose
   formation limits its turn rate does not overshoot and curl back round the goal, which
@@ -47,12 +48,14 @@ from __future__ import annotations
 import math
 
 from .angles import wrap
+from .ramp import ANGULAR_JERK, JERK, ramp
 from .slot import barrier_filter, obstacles_near, robots_near, speed_bound
 from .world import obstacle_rows
 
 HORIZON = 3.0            # s, look-ahead for moving obstacles
 ANGULAR_ACCEL = 2.0      # rad/s^2, reference angular-acceleration limit
 SLOT_SPEED_SHARE = 0.6   # share of the followers' top speed a turning leader may ask of a slot
+JERK_REACH = 1.5         # m: slots within it may see a turn's onset with a follower's jerk
 WAIT_FROM = 1.0          # m: a follower this far from its slot starts to slow the leader
 WAIT_SPAN = 1.0          # m more and the leader stops for it
 HEARD_WITHIN = 0.5       # s: only a follower heard from this recently is waited for
@@ -75,6 +78,7 @@ class LeaderPlanner:
         """
         self.x, self.y, self.theta = (float(v) for v in start)
         self.v = self.w = 0.0
+        self.alpha = 0.0           # the turn rate's acceleration (formation.core.ramp)
         self.gx, self.gy = goal
         self.cfg = cfg
         self.clearance = clearance
@@ -83,8 +87,15 @@ class LeaderPlanner:
         self.follower_speed = follower_speed
         self.body, self.robot_margin = body, robot_margin     # for the other robots
         self.angular_accel = ANGULAR_ACCEL
+        self.angular_jerk = ANGULAR_JERK
         if reach > 0:
             self.angular_accel = min(ANGULAR_ACCEL, 0.5 * follower_accel / reach)
+            # a slot at the reach sees the turn's jerk times the reach as its sideways jerk,
+            # which its follower's ramp follows late, and a slot farther than JERK_REACH
+            # is reached through more followers, each late: it gets JERK_REACH / reach of
+            # a follower's jerk (the deep followers of chains-46 fell 2x behind depth 1
+            # at a share of 0.5; narrow teams in clutter lag at a share of 0.2)
+            self.angular_jerk = min(ANGULAR_JERK, JERK * JERK_REACH / (reach * reach))
         self.sense = 0            # vortex rotation sense: 0 = free, +1 ccw, -1 cw
         self.stalled_time = 0.0
         self.arrived = False
@@ -150,6 +161,7 @@ class LeaderPlanner:
         self.x, self.y, self.theta = float(own.x), float(own.y), float(own.theta)
         self.v = min(c["max_speed"], max(0.0, float(own.v)))
         self.w = min(c["max_turn_rate"], max(-c["max_turn_rate"], float(own.w)))
+        self.alpha = 0.0
         self.stalled_time = 0.0
 
     def _attraction(self, guided: bool):
@@ -180,7 +192,11 @@ class LeaderPlanner:
         rx = ry = 0.0            # sum of repulsive (radial) forces
         side = 0.0               # which side of the goal line the active obstacles lie on
         active = False
-        vx, vy = self.v * math.cos(self.theta), self.v * math.sin(self.theta)
+        # a mover's closest approach is the one at our cruise speed on our heading: "where
+        # is it when I pass, if I go on", not at the speed of this tick, which the
+        # repulsion then changes (a period-2 swing of the reference's speed beside movers;
+        # and a leader that had slowed saw the mover reach it and stopped and turned)
+        vx, vy = c["max_speed"] * math.cos(self.theta), c["max_speed"] * math.sin(self.theta)
         clearance = self.clearance
         for cx, cy, ro, ovx, ovy in obstacle_rows(obstacles):
             if guided and not (ovx or ovy):
@@ -226,6 +242,18 @@ class LeaderPlanner:
         norm = math.hypot(fx, fy)
         scale = c["max_speed"] / max(norm, 1.0)
         return fx * scale, fy * scale
+
+    def _arc_speed(self, radius: float) -> float:
+        """The top speed v at which the turn rate allowed at v, w_max(v), still curves on an
+        arc of ``radius``: v <= w_max(v) radius.  w_max falls as v rises (the slots' share
+        of the followers' speed), so the bound is solved at its fixed point, not evaluated
+        at the current v: evaluated there, a radius above the reach overshoots it down and
+        up on alternate ticks, a +-max_accel bang of the reference that the torques follow."""
+        cap = self.cfg["max_turn_rate"] * radius
+        if self.reach > 0:            # w_max(v) = clip((S - v) / reach, 0.05, max_turn_rate)
+            fixed = SLOT_SPEED_SHARE * self.follower_speed * radius / (self.reach + radius)
+            cap = min(cap, max(0.05 * radius, fixed))
+        return cap
 
     def _wide_arc(self, w_des: float, dist: float, off: float) -> float:
         """With ``wide_arcs`` (a formation whose chains all turn with this leader's frame,
@@ -292,12 +320,15 @@ class LeaderPlanner:
                 off = abs(math.sin(wrap(math.atan2(self.gy - self.y, self.gx - self.x)
                                         - self.theta)))
                 if off > 1e-3:
-                    v_des = min(v_des, w_max * dist / (2.0 * off))
+                    v_des = min(v_des, self._arc_speed(dist / (2.0 * off)))
                 w_des = self._wide_arc(w_des, dist, off)
+        # the forward speed is bounded in acceleration only: none of its caps depends on
+        # the speed it caps (the arc's is solved at its fixed point, a mover's closest
+        # approach is taken at cruise speed); the turn is jerk-bounded for the slots
         dv = c["max_accel"] * dt
-        dw = self.angular_accel * dt
         self.v += min(dv, max(-dv, v_des - self.v))
-        self.w += min(dw, max(-dw, w_des - self.w))
+        self.w, self.alpha = ramp(self.w, self.alpha, w_des, self.angular_accel,
+                                 self.angular_jerk, dt)
         self.stalled_time = self.stalled_time + dt if (self.v < 0.01 and not self.arrived) else 0.0
         self._progress(dt, waiting)
         th_mid = self.theta + 0.5 * self.w * dt

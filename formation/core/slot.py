@@ -11,7 +11,10 @@ slot: desired velocity u = slot velocity + k_slot (slot - reference), passed thr
 safety filter (Assumption 2: keep clear of obstacles, moving ones too, and of the other
 robots), then steered like eq. (11).  The reference never reverses: if the slot lies
 just behind, it waits for the slot to come; farther behind, it turns toward it.  Heading and (v, w) are therefore those of a
-unicycle, and when an obstacle is no longer near the k_slot term brings it back.
+unicycle, and when an obstacle is no longer near the k_slot term brings it back.  Its
+speed and turn rate ramp with bounded jerk (formation.core.ramp): the slot velocity comes
+from the leader's measured motion, and its tick-to-tick ripple would otherwise pass on as
+an acceleration of +-max_accel on alternate ticks.
 
 At rest in the slot (the leader at rest, the reference within ALIGN_RADIUS of the slot)
 the reference turns in place to the leader's heading, as eq. (22)'s formation has it
@@ -49,6 +52,7 @@ from __future__ import annotations
 import math
 
 from .angles import wrap
+from .ramp import ANGULAR_JERK, JERK, ramp
 from .trail import TRAIL_POINTS, TRAIL_STEP, Trail, segment_gap  # noqa: F401  (slot.Trail etc.)
 from .world import obstacle_rows
 
@@ -208,6 +212,7 @@ class FollowerPlanner:
         follower that leads others limits its own turning like a leader does."""
         self.x, self.y, self.theta = (float(v) for v in start)
         self.v = self.w = 0.0
+        self.a = self.alpha = 0.0    # the reference's accelerations (formation.core.ramp)
         self.l, self.psi, self.d = separation, bearing, castor_offset
         self.k_slot = cfg["k_slot"]
         self.margin = cfg["safety_margin"]
@@ -219,6 +224,7 @@ class FollowerPlanner:
         self.angular_accel = ANGULAR_ACCEL
         if reach > 0:
             self.angular_accel = min(ANGULAR_ACCEL, 2.0 * cfg["max_accel"] / reach)
+        self.jerk, self.angular_jerk = JERK, ANGULAR_JERK    # formation.core.ramp
         self.filtered = False        # the safety filter changed u on the last tick
         self._near: list = []        # its barrier conditions (dx, dy, reach, ovx, ovy, brake)
         self.slot_xy = (self.x, self.y)      # the commanded slot of the last tick (step)
@@ -339,6 +345,7 @@ class FollowerPlanner:
         self.x, self.y, self.theta = float(own.x), float(own.y), float(own.theta)
         self.v = min(self.max_speed, max(0.0, float(own.v)))
         self.w = min(self.max_turn_rate, max(-self.max_turn_rate, float(own.w)))
+        self.a = self.alpha = 0.0
 
     def hold(self, dt: float):
         """No usable leader pose: decelerate the reference to a controlled stop."""
@@ -397,10 +404,8 @@ class FollowerPlanner:
             w_max = min(w_max, max(0.5, (max_speed - v) / reach))
         v_des = min(max_speed, max(0.0, v_des))
         w_des = min(w_max, max(-w_max, w_des))
-        dv = self.max_accel * dt
-        dw = self.angular_accel * dt
-        v += min(dv, max(-dv, v_des - v))
-        w += min(dw, max(-dw, w_des - w))
+        v, self.a = ramp(v, self.a, v_des, self.max_accel, self.jerk, dt, brake_now=True)
+        w, self.alpha = ramp(w, self.alpha, w_des, self.angular_accel, self.angular_jerk, dt)
         th_mid = th + 0.5 * w * dt
         self.x = x = self.x + v * math.cos(th_mid) * dt
         self.y = y = self.y + v * math.sin(th_mid) * dt

@@ -67,7 +67,7 @@ def test_fit_keeps_any_wheel_torque_pair_within_the_bounds(v, w, tau_r, tau_l):
 
 
 @pytest.mark.parametrize("scene,seeds", [("chains-0", (0, 1)), ("team-0", (5, 6)),
-                                         ("paper-static", (5,))])
+                                         ("paper-static", (9,))])
 def test_random_starvation_plans_break_no_limit(scene, seeds):
     """Robots that miss bursts of 1-15 ticks at random (formation campaign's ``bursts``:
     the axes hold the last torque, then their watchdog brakes) in the simulator: no
@@ -79,9 +79,10 @@ def test_random_starvation_plans_break_no_limit(scene, seeds):
         assert got["speed_over_limit"] <= 1.0 + MARGIN, got
 
 
-@pytest.mark.parametrize("scene,seed", [("team-0", 5), ("paper-static", 5)])
+@pytest.mark.parametrize("scene,seed", [("team-0", 6), ("paper-static", 9)])
 def test_the_plans_break_limits_without_the_guard(scene, seed):
     """Without the guard these draws do break the limits.  (chains-0's do not, in the chain
-    frame, seeds 0-7: its followers hold no reach turn caps to fight, so it is checked
-    above for the guarded run only.)"""
+    frame, seeds 0-11: its followers hold no reach turn caps to fight, so it is checked
+    above for the guarded run only.  With the jerk-limited references (formation.core.ramp)
+    fewer plans break them unguarded: of seeds 0-11, team-0's 5, 6, 7, 10; paper-static's 5, 9.)"""
     assert draw(scene, seed, 40.0, guarded=False)["violations"] >= 1

@@ -43,5 +43,7 @@ def test_followers_stay_damped_when_the_controller_runs_every_nth_tick(every):
     rms = max(ok["formation_rms"].values())
     assert rms <= 1.6 * max(nominal["formation_rms"].values())
     assert ok["v_max"] <= nominal["v_max"] + 0.05
-    assert max(raw["formation_rms"].values()) > 3 * rms     # without the scaling it swings
+    # without the scaling it swings (less since the references ramp with bounded jerk:
+    # rms 0.108 -> 0.083 m at every 2nd tick, the scaled run's 0.021 unchanged)
+    assert max(raw["formation_rms"].values()) > 2.5 * rms
     assert raw["v_max"] > ok["v_max"] + 0.05
