@@ -93,8 +93,7 @@ class LeaderPlanner:
             # a slot at the reach sees the turn's jerk times the reach as its sideways jerk,
             # which its follower's ramp follows late, and a slot farther than JERK_REACH
             # is reached through more followers, each late: it gets JERK_REACH / reach of
-            # a follower's jerk (the deep followers of chains-46 fell 2x behind depth 1
-            # at a share of 0.5; narrow teams in clutter lag at a share of 0.2)
+            # a follower's jerk, so deep chains start turning gently and narrow teams not
             self.angular_jerk = min(ANGULAR_JERK, JERK * JERK_REACH / (reach * reach))
         self.sense = 0            # vortex rotation sense: 0 = free, +1 ccw, -1 cw
         self.stalled_time = 0.0
