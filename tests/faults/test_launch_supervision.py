@@ -91,6 +91,10 @@ def test_sigstop_of_a_follower_is_logged_lost_and_back_and_the_run_goes_on(procs
     # on the scenario clock: robot 2's own record misses the ticks it was frozen
     rec = np.load(out / "robot2.npz")["t"]
     missing = np.nonzero(np.isnan(rec[:int(15.0 * 100)]))[0] / 100.0
+    # the frozen stretch is the longest run of missed ticks; an overrun elsewhere (a loaded
+    # host: ticks are skipped, not caught up) may miss a tick of its own
+    runs = np.split(missing, np.nonzero(np.diff(missing) > 0.015)[0] + 1)
+    missing = max(runs, key=len)
     assert len(missing) >= 150, len(missing)
     assert 5.0 - 0.02 <= missing[0] <= 5.0 + TOL and 7.0 - 0.05 <= missing[-1] <= 7.0 + 2 * TOL, \
         (missing[0], missing[-1])
