@@ -25,6 +25,16 @@ Rules (what makes each feasible):
 * ``team``: 5-7 robots, a V of two chains (followers of followers) or two files behind
   the leader (l 1.2-1.8 m); 4-8 discs as in ``clutter`` (surfaces at least 3.5 m apart,
   clear of the start and the goal by the formation's reach + 2 m).
+* ``crossing``: the team (the paper's triangle, or a V of 5 with l = 1.5 m) starts
+  2-8 m short of its goal and comes to rest there; then 1-3 discs (radius 0.3-0.8 m,
+  0.1-0.35 m/s, any direction) cross it, each aimed at one robot's place at rest
+  (within its radius + 0.2 m of it: standing, that robot is hit) once the team is at
+  rest: when the team is due (the straight-line time at 0.45 m/s + 3 s) a mover is
+  still 2.7-4.7 m beyond the formation's reach from the place it is aimed at, and no
+  mover comes within 2 m of a robot's start before then.  The duration is 40 s after
+  the last mover is 1.5 m clear of every robot's place.  A robot at rest must make way (formation.core.make_way);
+  the world is feasible as long as each can: cross 1.6 m at its cruise speed after a
+  turn, in the mover's 8 s look-ahead.
 * ``chains``: a leader with two chains of followers of followers, depth 2-7
   (l = 1.5 m, psi = +-3 pi / 4), no obstacle; the goal 30-50 m away, the leader's first
   heading up to 60 degrees off it (it starts with a turn).
@@ -39,7 +49,7 @@ import numpy as np
 from .generate import to_toml
 from .scenario import Scenario, parse
 
-FAMILIES = ("clutter", "passage", "movers", "team", "chains")
+FAMILIES = ("clutter", "passage", "movers", "team", "chains", "crossing")
 PAPER_BEARING = 3 * math.pi / 4
 
 
@@ -133,6 +143,45 @@ def _movers(rng, length: float, robots: list[dict]) -> list[dict]:
     return out
 
 
+def _crossers(rng, length: float, robots: list[dict]) -> tuple[list[dict], float]:
+    """1-3 discs each aimed at one robot's place at rest at the goal (local frame), and
+    the latest time one is still within 1.5 m of a place."""
+    places = [(length + r["start"][0], r["start"][1]) for r in robots]
+    due = length / 0.45 + 3.0
+    reach = _reach(robots)
+    out: list[dict] = []
+    latest = due
+    for _ in range(int(rng.integers(1, 4))):
+        for _try in range(1000):
+            px, py = places[int(rng.integers(len(places)))]
+            r = rng.uniform(0.3, 0.8)
+            speed = rng.uniform(0.1, 0.35)
+            ang = rng.uniform(-math.pi, math.pi)
+            vx, vy = speed * math.cos(ang), speed * math.sin(ang)
+            off = rng.uniform(-(r + 0.2), r + 0.2)
+            # when the team is due, still beyond the leader's field of it (the formation's
+            # reach + 2.5 m influence): a mover that crosses the goal while the team
+            # arrives is another case (it herds the leader, see the README)
+            th = due + (r + reach + 2.7 + rng.uniform(0.0, 2.0)) / speed
+            hx, hy = px - off * math.sin(ang), py + off * math.cos(ang)  # across its way
+            x0, y0 = hx - vx * th, hy - vy * th
+            ts = np.linspace(0.0, due, 200)
+            mx, my = x0 + vx * ts, y0 + vy * ts
+            if any(np.min(np.hypot(mx - rs["start"][0], my - rs["start"][1])) - r < 2.0
+                   for rs in robots):
+                continue
+            out.append({"center": [x0, y0], "radius": r, "velocity": [vx, vy]})
+            # until it is 1.5 m clear of every place (its way may cross more than one)
+            ts = np.linspace(0.0, th + (r + reach + 4.0) / speed, 400)
+            mx, my = x0 + vx * ts, y0 + vy * ts
+            near = np.zeros(len(ts), dtype=bool)
+            for qx, qy in places:
+                near |= np.hypot(mx - qx, my - qy) < r + 1.5
+            latest = max(latest, float(ts[near][-1]) if near.any() else th)
+            break
+    return out, latest
+
+
 def _turn(robots: list[dict], obstacles: list[dict], heading: float, turn: float,
           length: float) -> None:
     """The team turned to the leader's first heading, then the world turned as a whole
@@ -192,6 +241,10 @@ def world(family: str, seed: int) -> Scenario:
         length = rng.uniform(24.0, 34.0)
         for x, y, r in _discs(rng, int(rng.integers(4, 9)), length, 7.3, 3.5, _reach(robots) + 2.0):
             obstacles.append({"center": [x, y], "radius": r})
+    elif family == "crossing":
+        robots = _team("triangle", 3, 2.0) if rng.random() < 0.5 else _team("v", 5, 1.5)
+        length = rng.uniform(2.0, 8.0)
+        obstacles, latest = _crossers(rng, length, robots)
     elif family == "chains":
         depth = int(rng.integers(2, 8))
         robots = _team("v", 1 + 2 * depth, 1.5)
@@ -199,6 +252,8 @@ def world(family: str, seed: int) -> Scenario:
         heading = rng.uniform(-math.pi / 3, math.pi / 3)
     _turn(robots, obstacles, heading, turn, length)
     duration = round(3.0 * length / 0.5 + 20.0, 1)
+    if family == "crossing":
+        duration = round(latest + 40.0, 1)
     data = {"scenario": {"name": f"{family}-{seed}", "duration": duration, "seed": int(seed)},
             "robots": robots, "obstacles": obstacles}
     return parse(data, f"<world {family}-{seed}>")

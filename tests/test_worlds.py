@@ -29,6 +29,27 @@ def test_worlds_are_repeatable_and_feasible_by_construction(family):
                 assert math.dist(lead.goal, o.center) - o.radius > 2.0
 
 
+def test_crossing_movers_are_aimed_at_a_place_at_rest_and_clear_of_the_starts():
+    """The crossing family's rule (formation.worlds): each mover passes within its radius
+    + 0.2 m of one robot's place at the goal, and keeps 2 m from every robot's start until
+    the team is due."""
+    for seed in range(20):
+        scn = worlds.world("crossing", seed)
+        lead = scn.leaders[0]
+        places = [(lead.goal[0] + r.start[0] - lead.start[0],
+                   lead.goal[1] + r.start[1] - lead.start[1]) for r in scn.robots]
+        due = math.dist(lead.start[:2], lead.goal) / 0.45 + 3.0
+        assert 1 <= len(scn.obstacles) <= 3
+        for o in scn.obstacles:
+            vx, vy = o.velocity
+            ts = [k * 0.05 for k in range(int(scn.duration / 0.05))]
+            path = [(o.center[0] + vx * t, o.center[1] + vy * t) for t in ts]
+            assert min(math.dist(p, q) for p in path for q in places) <= o.radius + 0.2 + 0.01
+            for r in scn.robots:
+                early = [p for p, t in zip(path, ts) if t <= due]
+                assert min(math.dist(p, r.start[:2]) for p in early) - o.radius >= 2.0 - 0.01
+
+
 def test_worlds_cli_writes_scenarios_that_load(tmp_path):
     out = subprocess.run([sys.executable, "-m", "formation.cli", "worlds", "passage",
                           "--seeds", "3-4", "--out", str(tmp_path)],
