@@ -37,6 +37,7 @@ from .safe_stop import SafeStop
 from .sliding_mode import SlidingModeController
 from .slot import (COLUMN_SPACING, FollowerPlanner, Trail, column_distances, segment_gap,
                    slot_point)
+from .world import obstacle_rows
 
 REST_SPEED = 0.02        # m/s and rad/s below which a robot counts as at rest
 SLOT_TOLERANCE = 0.1     # m, a follower this close to its slot (and at rest) is done
@@ -227,6 +228,12 @@ class Agent:
         tr, tl, _ = self.safe_stop.step(own.v, own.w, hold=dt)
         return Command(tr, tl, State(own.x, own.y, own.theta, 0.0, 0.0), 0.0, 0.0, False)
 
+    def _in_a_movers_way(self, x: float, y: float, obstacles) -> bool:
+        """Making way for a mover, or standing where one will pass (at any time): not done,
+        so the run does not end with a robot at rest in a mover's way."""
+        mw = self.planner.make_way
+        return mw.active or (obstacles is not None and mw.ever_hit(x, y, obstacle_rows(obstacles)))
+
     def step(self, t: float, own: State, leader: State | None = None,
              obstacles=None, neighbours=None, followers=None, frame=None) -> Command:
         """One control tick at time t.  A follower given ``leader=None`` (lost or stale)
@@ -257,8 +264,14 @@ class Agent:
         if self.role == "leader":
             lag = self.follower_lag(own, followers) if followers else 0.0
             xr, yr, thr, vr, wr = planner.step(obstacles, dt, neighbours, lag)
+            if self.chain_frame and (planner.arrived or planner.mode == "stopped"):
+                # the formation at rest keeps its heading while the leader makes way for a
+                # mover (it turns at its own limits, formation.core.make_way): its slots
+                # move with the leader's position only, not swung round by its turns
+                self.frame_out = (planner.rest_heading, 0.0)
             done = (planner.arrived and abs(v) < REST_SPEED and abs(w) < REST_SPEED
-                    and math.hypot(x - planner.gx, y - planner.gy) <= self.goal_tolerance)
+                    and math.hypot(x - planner.gx, y - planner.gy) <= self.goal_tolerance
+                    and not self._in_a_movers_way(x, y, obstacles))
         else:
             if leader is None:            # no usable leader pose: controlled stop
                 xr, yr, thr, vr, wr = planner.hold(dt)
@@ -272,7 +285,8 @@ class Agent:
                 sx, sy = planner.slot_xy
                 done = (abs(v) < REST_SPEED and abs(w) < REST_SPEED
                         and abs(leader.v) < REST_SPEED
-                        and math.hypot(x - sx, y - sy) <= SLOT_TOLERANCE)
+                        and math.hypot(x - sx, y - sy) <= SLOT_TOLERANCE
+                        and not self._in_a_movers_way(x, y, obstacles))
         ref = State(xr, yr, thr, vr, wr)
         why = self.envelope.check(own, ref)
         if why is not None:

@@ -48,6 +48,7 @@ from __future__ import annotations
 import math
 
 from .angles import wrap
+from .make_way import MakeWay
 from .ramp import ANGULAR_JERK, JERK, ramp
 from .slot import barrier_filter, obstacles_near, robots_near, speed_bound
 from .world import obstacle_rows
@@ -56,6 +57,8 @@ HORIZON = 3.0            # s, look-ahead for moving obstacles
 ANGULAR_ACCEL = 2.0      # rad/s^2, reference angular-acceleration limit
 SLOT_SPEED_SHARE = 0.6   # share of the followers' top speed a turning leader may ask of a slot
 JERK_REACH = 1.5         # m: slots within it may see a turn's onset with a follower's jerk
+HELD_SPEED = 0.05         # m/s: a leader's reference below this, and asked for no more, is
+                          # held at rest (step: it makes way for a mover)
 WAIT_FROM = 1.0          # m: a follower this far from its slot starts to slow the leader
 WAIT_SPAN = 1.0          # m more and the leader stops for it
 HEARD_WITHIN = 0.5       # s: only a follower heard from this recently is waited for
@@ -106,6 +109,12 @@ class LeaderPlanner:
         self._since = 0.0         # s of driving since the last PROGRESS_GAIN
         self._handback = math.inf  # cost-to-go the guide must pass to hand back (_progress)
         self._repelled = False    # an obstacle was within the field's influence (field)
+        self._own_limits = False  # making way: turn at the leader's own limits (_stand)
+        self.make_way = MakeWay(body + robot_margin, cfg["max_speed"],   # standing (_stand)
+                                2 * body + robot_margin)
+        self._home = (self.gx, self.gy)   # where a standing leader stands: its goal, or
+                                          # where it stopped
+        self.rest_heading = self.theta    # and its heading there (set when it comes to stand)
 
     def set_guide(self, guide) -> None:
         """The guide (formation.core.guide.NavigationField) for local minima; None if
@@ -145,6 +154,8 @@ class LeaderPlanner:
             self._since = 0.0        # no guide was set: the field alone, as the paper
         else:
             self.mode = "stopped"
+            self._home = (self.x, self.y)
+            self.rest_heading = self.theta
 
     def _field_reach(self) -> float:
         """Distance from a disc surface within which the field feels the disc: a minimum
@@ -272,6 +283,70 @@ class LeaderPlanner:
         w_arc = self.v / r
         return min(w_arc, max(-w_arc, w_des))
 
+    def _stand(self, obstacles, neighbours) -> tuple[float, float]:
+        """(v_des, w_des) of a leader that stands (at its goal, or stopped): it makes way
+        for a mover that would hit it (formation.core.make_way), and goes home after."""
+        c = self.cfg
+        rows = obstacle_rows(obstacles)
+        u = self.make_way.step(self.x, self.y, self.theta, rows,
+                               neighbours if neighbours is not None else (), self._home)
+        if u is not None and u != (0.0, 0.0):
+            return self._escape(u, rows, neighbours)
+        home = u is None
+        w_max = self._turn_limit()
+        if home:                                       # home, on the attraction (eq. 9)
+            ex, ey = self._home[0] - self.x, self._home[1] - self.y
+            d = math.hypot(ex, ey)
+            if d <= 0.25 * c["goal_tolerance"]:      # home: face as it came to stand, so
+                err = wrap(self.rest_heading - self.theta)   # the formation at rest is
+                if abs(err) < 1e-3:                  # where it was before it made way
+                    return 0.0, 0.0
+                # in the chain frame the slots keep the rest heading (Agent.step), so
+                # the turn swings none of them: the leader's own limits
+                self._own_limits = self.wide_arcs
+                w_max = c["max_turn_rate"] if self.wide_arcs else self._turn_limit()
+                return 0.0, min(w_max, max(-w_max, c["k_theta"] * err))
+            k = c["k_att"] / max(d, 1.0)
+            u = (k * ex, k * ey)
+        return self._drive(u, rows, neighbours, w_max, (d, ex, ey) if home else None)
+
+    def _escape(self, u, rows, neighbours) -> tuple[float, float]:
+        """(v_des, w_des) along a velocity that makes way for a mover: its own safety
+        first, so it turns at its own limits; the slots swing, and the followers make way
+        for themselves."""
+        self._own_limits = True
+        return self._drive(u, rows, neighbours, self.cfg["max_turn_rate"], None)
+
+    def _drive(self, u, rows, neighbours, w_max: float, home) -> tuple[float, float]:
+        """(v_des, w_des) toward the velocity ``u`` through the barrier filter; ``home``:
+        (distance, ex, ey) to the place it goes back to, on one arc."""
+        c = self.cfg
+        near = obstacles_near(self.x, self.y, rows, self.body, self.robot_margin)
+        if neighbours is not None and len(neighbours):
+            near += robots_near(self.x, self.y, neighbours, self.body, self.robot_margin,
+                                c["max_accel"])
+        ux, uy, _ = barrier_filter(u[0], u[1], near)
+        if math.hypot(ux, uy) < 1e-6:
+            return 0.0, 0.0
+        ct, st = math.cos(self.theta), math.sin(self.theta)
+        v_des = min(c["max_speed"], max(0.0, c["k_p"] * (ux * ct + uy * st)))   # eq. (11)
+        if near:
+            v_des = min(v_des, speed_bound(near, ct, st))
+        w_des = c["k_theta"] * wrap(math.atan2(uy, ux) - self.theta)
+        if home is not None:    # on one arc, as the field's last metre (step), or it orbits
+            d, ex, ey = home
+            off = abs(math.sin(wrap(math.atan2(ey, ex) - self.theta)))
+            if off > 1e-3:
+                v_des = min(v_des, self._arc_speed(d / (2.0 * off)))
+        return v_des, min(w_max, max(-w_max, w_des))
+
+    def _turn_limit(self) -> float:
+        """The turn rate that keeps every slot's speed within the followers' limit."""
+        w_max = self.cfg["max_turn_rate"]
+        if self.reach > 0:
+            w_max = min(w_max, max(0.05, (SLOT_SPEED_SHARE * self.follower_speed - self.v) / self.reach))
+        return w_max
+
     def step(self, obstacles, dt: float, neighbours=None, lag: float = 0.0):
         """Advance the reference by dt; returns (x, y, theta, v, w).
 
@@ -281,11 +356,14 @@ class LeaderPlanner:
         c = self.cfg
         dist = math.hypot(self.gx - self.x, self.gy - self.y)
         waiting = lag > WAIT_FROM
+        self._own_limits = False
         if self.arrived or dist <= 0.25 * c["goal_tolerance"]:
-            self.arrived = True
-            v_des = w_des = 0.0
+            if not self.arrived:
+                self.arrived = True
+                self.rest_heading = self.theta
+            v_des, w_des = self._stand(obstacles, neighbours)
         elif self.mode == "stopped":
-            v_des = w_des = 0.0
+            v_des, w_des = self._stand(obstacles, neighbours)
         else:
             ux, uy = self.field(obstacles)
             if self.mode == "guide":
@@ -308,9 +386,7 @@ class LeaderPlanner:
                                     c["max_accel"])
             if near:
                 v_des = min(v_des, speed_bound(near, ct, st))
-            w_max = c["max_turn_rate"]
-            if self.reach > 0:        # keep every slot's speed within the followers' limit
-                w_max = min(w_max, max(0.05, (SLOT_SPEED_SHARE * self.follower_speed - self.v) / self.reach))
+            w_max = self._turn_limit()
             w_des = min(w_max, max(-w_max, w_des))
             if dist < 1.0 or (self.mode == "field" and not self._repelled):
                 # heading for the goal: no faster than the turn limit can curve onto it on
@@ -321,13 +397,24 @@ class LeaderPlanner:
                 if off > 1e-3:
                     v_des = min(v_des, self._arc_speed(dist / (2.0 * off)))
                 w_des = self._wide_arc(w_des, dist, off)
+            if (self.v < HELD_SPEED and v_des < HELD_SPEED) or self.make_way.sides:
+                # held at rest (waiting for a follower, or by the barrier condition): a
+                # robot standing still that a mover will hit gets out of its way; the
+                # field takes it on from wherever it makes way to
+                rows = obstacle_rows(obstacles)
+                u = self.make_way.step(self.x, self.y, self.theta, rows,
+                                       neighbours if neighbours is not None else ())
+                if u is not None and u != (0.0, 0.0):
+                    v_des, w_des = self._escape(u, rows, neighbours)
         # the forward speed is bounded in acceleration only: none of its caps depends on
         # the speed it caps (the arc's is solved at its fixed point, a mover's closest
         # approach is taken at cruise speed); the turn is jerk-bounded for the slots
         dv = c["max_accel"] * dt
         self.v += min(dv, max(-dv, v_des - self.v))
-        self.w, self.alpha = ramp(self.w, self.alpha, w_des, self.angular_accel,
-                                 self.angular_jerk, dt)
+        own = self._own_limits
+        self.w, self.alpha = ramp(self.w, self.alpha, w_des,
+                                  ANGULAR_ACCEL if own else self.angular_accel,
+                                  ANGULAR_JERK if own else self.angular_jerk, dt)
         self.stalled_time = self.stalled_time + dt if (self.v < 0.01 and not self.arrived) else 0.0
         self._progress(dt, waiting)
         th_mid = self.theta + 0.5 * self.w * dt

@@ -52,6 +52,7 @@ from __future__ import annotations
 import math
 
 from .angles import wrap
+from .make_way import MakeWay
 from .ramp import ANGULAR_JERK, JERK, ramp
 from .trail import TRAIL_POINTS, TRAIL_STEP, Trail, segment_gap  # noqa: F401  (slot.Trail etc.)
 from .world import obstacle_rows
@@ -234,6 +235,8 @@ class FollowerPlanner:
         self.trail = Trail()         # the leader's positions
         self.siblings: list = []     # (l, psi) of every direct follower of our leader (set_siblings)
         self._sibling_reach = separation
+        self.make_way = MakeWay(body_radius + self.margin, self.max_speed,   # movers
+                                2 * body_radius + self.margin)
 
     def free_turning(self) -> None:
         """Turn like a follower no other robot's slot turns with (Agent.use_chain_frame)."""
@@ -320,8 +323,9 @@ class FollowerPlanner:
             rate = (vx * ay - vy * ax) / sp2
         return leader.x + rx, leader.y + ry, vx, vy, rate
 
-    def desired_velocity(self, motion, obstacles, neighbours) -> tuple[float, float]:
-        """u = slot velocity + k_slot (slot - reference), then the safety filter.
+    def desired_velocity(self, motion, obstacles, neighbours, way=None) -> tuple[float, float]:
+        """u = slot velocity + k_slot (slot - reference), then the safety filter; ``way``
+        (a velocity making way for a mover, formation.core.make_way) in place of the first.
 
         ``obstacles``: a ``World.at(t)`` tuple or its ``obstacle_rows``;
         ``neighbours``: (K, 2) xy of the other robots, an array or a list of pairs.
@@ -330,8 +334,11 @@ class FollowerPlanner:
         previous one (so the order is part of the result)."""
         sx, sy, fvx, fvy, _ = motion
         x, y = self.x, self.y
-        ux = fvx + self.k_slot * (sx - x)
-        uy = fvy + self.k_slot * (sy - y)
+        if way is None:
+            ux = fvx + self.k_slot * (sx - x)
+            uy = fvy + self.k_slot * (sy - y)
+        else:
+            ux, uy = way
         near = obstacles_near(x, y, obstacles, self.body, self.margin)
         if neighbours is not None:
             near += robots_near(x, y, neighbours, self.body, self.margin, self.max_accel)
@@ -362,8 +369,27 @@ class FollowerPlanner:
         if self.column is not None:
             motion = self._contracted(leader, motion, obstacles, dt, rest_heading)
         self.slot_xy = motion[:2]
-        ux, uy = self.desired_velocity(motion, obstacles, neighbours)
-        if (abs(leader.v) < REST and abs(leader.w) < REST and not self.filtered
+        standing = abs(leader.v) < REST and abs(leader.w) < REST
+        # a mover that would hit us standing is made way for; a follower whose slot moves
+        # makes way once the slot itself would be run over (it lies across the mover's
+        # way, e.g. beside a leader that makes way) or the mover would hit us on our way
+        # to the slot, as if it stood; otherwise its leader keeps the formation clear and
+        # the barrier filter guards it
+        way = None
+        sx, sy, svx, svy = motion[:4]
+        k = self.k_slot
+        if (standing or self.make_way.sides
+                or self.make_way.threatened(sx, sy, obstacles, svx, svy)
+                or self.make_way.threatened(self.x, self.y, obstacles, svx + k * (sx - self.x),
+                                            svy + k * (sy - self.y))):
+            way = self.make_way.step(self.x, self.y, self.theta, obstacles,
+                                     neighbours if neighbours is not None else (), (sx, sy))
+            if way == (0.0, 0.0) and not standing:
+                way = None
+        else:
+            self.make_way.active = False
+        ux, uy = self.desired_velocity(motion, obstacles, neighbours, way)
+        if (standing and way is None and not self.filtered
                 and math.hypot(motion[0] - self.x, motion[1] - self.y) < ALIGN_RADIUS):
             # at rest in the slot: take the leader's (or the chain frame's) heading, the
             # formation at rest, which places our own followers' slots where it has them
@@ -381,7 +407,7 @@ class FollowerPlanner:
                     v_des = min(v_des, speed_bound(self._near, ct, st))
                 w_des = motion[4] + turn
             elif (math.hypot(motion[0] - self.x, motion[1] - self.y) < WAIT_RADIUS
-                  and not self.filtered):
+                  and not self.filtered and way is None):
                 v_des = w_des = 0.0                          # slot just behind: let it come
             else:                                            # turn toward u, then drive
                 v_des = 0.0
