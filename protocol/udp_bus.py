@@ -243,6 +243,8 @@ class LoopbackUdpBus(can.BusABC):
 
     def send_raw_many(self, frames, timeout: float | None = None) -> None:
         """:meth:`send_many` of raw data frames (can_id, dlc, data): the same datagrams."""
+        # send_many's batching, inlined rather than shared through a generator: this is
+        # the robots' and the plant's hot path, where the generator made every burst slower
         parts: list[bytes] = []
         size = 0
         pack, chan, sender = _HEADER.pack, self._chan & 0xFFFFFFFF, self._sender
