@@ -32,9 +32,9 @@ Rules (what makes each feasible):
   rest: when the team is due (the straight-line time at 0.45 m/s + 3 s) a mover is
   still 2.7-4.7 m beyond the formation's reach from the place it is aimed at, and no
   mover comes within 2 m of a robot's start before then.  The duration is 40 s after
-  the last mover is 1.5 m clear of every robot's place.  A robot at rest must make way (formation.core.make_way);
-  the world is feasible as long as each can: cross 1.6 m at its cruise speed after a
-  turn, in the mover's 8 s look-ahead.
+  the last mover is 1.5 m clear of every robot's place.  A robot at rest must make way
+  (formation.core.make_way); the world is feasible as long as each can: cross 1.6 m at
+  its cruise speed after a turn, in the mover's 8 s look-ahead.
 * ``chains``: a leader with two chains of followers of followers, depth 2-7
   (l = 1.5 m, psi = +-3 pi / 4), no obstacle; the goal 30-50 m away, the leader's first
   heading up to 60 degrees off it (it starts with a turn).

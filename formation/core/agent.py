@@ -228,11 +228,11 @@ class Agent:
         tr, tl, _ = self.safe_stop.step(own.v, own.w, hold=dt)
         return Command(tr, tl, State(own.x, own.y, own.theta, 0.0, 0.0), 0.0, 0.0, False)
 
-    def _in_a_movers_way(self, x: float, y: float, obstacles) -> bool:
+    def _in_a_movers_way(self, x: float, y: float, rows) -> bool:
         """Making way for a mover, or standing where one will pass (at any time): not done,
         so the run does not end with a robot at rest in a mover's way."""
         mw = self.planner.make_way
-        return mw.active or (obstacles is not None and mw.ever_hit(x, y, obstacle_rows(obstacles)))
+        return mw.active or (rows is not None and mw.ever_hit(x, y, rows))
 
     def step(self, t: float, own: State, leader: State | None = None,
              obstacles=None, neighbours=None, followers=None, frame=None) -> Command:
@@ -259,6 +259,9 @@ class Agent:
             dt, late = self.T, dt
         x, y, th, v, w = own
         planner = self.planner
+        if obstacles is not None:
+            obstacles = obstacle_rows(obstacles)     # once for the tick: the planners and
+                                                     # _in_a_movers_way take the rows as they are
         if self.follower_columns:
             self.trail.add(x, y)
         if self.role == "leader":

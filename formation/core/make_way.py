@@ -74,10 +74,8 @@ class MakeWay:
         threats = []              # (i, m, tca, nx, ny, keep) of every mover made way for
         watched = False
         for i, row in enumerate(rows):
-            if not (row[3] or row[4]):
-                continue
             got = _passes(x, y, row, HORIZON)
-            if got is None:
+            if got is None:                          # it stands
                 continue
             m, miss, tca, nx, ny = got
             keep = row[2] + self.keep
@@ -164,7 +162,7 @@ class MakeWay:
         tx, ty = x + ex * dist, y + ey * dist
         mine = {t[0] for t in threats}
         for j, row in enumerate(rows):
-            if j in mine or not (row[3] or row[4]):
+            if j in mine:
                 continue
             got = _passes(tx, ty, row, HORIZON)
             if got is not None and got[1] < row[2] + self.keep:

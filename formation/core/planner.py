@@ -283,11 +283,11 @@ class LeaderPlanner:
         w_arc = self.v / r
         return min(w_arc, max(-w_arc, w_des))
 
-    def _stand(self, obstacles, neighbours) -> tuple[float, float]:
+    def _stand(self, rows, neighbours) -> tuple[float, float]:
         """(v_des, w_des) of a leader that stands (at its goal, or stopped): it makes way
-        for a mover that would hit it (formation.core.make_way), and goes home after."""
+        for a mover that would hit it (formation.core.make_way), and goes home after.
+        ``rows``: the obstacles' ``obstacle_rows``."""
         c = self.cfg
-        rows = obstacle_rows(obstacles)
         u = self.make_way.step(self.x, self.y, self.theta, rows,
                                neighbours if neighbours is not None else (), self._home)
         if u is not None and u != (0.0, 0.0):
@@ -354,6 +354,7 @@ class LeaderPlanner:
         the followers' barrier condition toward each (slot.speed_bound), so a leader
         that turns back into its own formation does not drive into a robot."""
         c = self.cfg
+        obstacles = obstacle_rows(obstacles)          # converted once for this tick
         dist = math.hypot(self.gx - self.x, self.gy - self.y)
         waiting = lag > WAIT_FROM
         self._own_limits = False
@@ -401,11 +402,10 @@ class LeaderPlanner:
                 # held at rest (waiting for a follower, or by the barrier condition): a
                 # robot standing still that a mover will hit gets out of its way; the
                 # field takes it on from wherever it makes way to
-                rows = obstacle_rows(obstacles)
-                u = self.make_way.step(self.x, self.y, self.theta, rows,
+                u = self.make_way.step(self.x, self.y, self.theta, obstacles,
                                        neighbours if neighbours is not None else ())
                 if u is not None and u != (0.0, 0.0):
-                    v_des, w_des = self._escape(u, rows, neighbours)
+                    v_des, w_des = self._escape(u, obstacles, neighbours)
         # the forward speed is bounded in acceleration only: none of its caps depends on
         # the speed it caps (the arc's is solved at its fixed point, a mover's closest
         # approach is taken at cruise speed); the turn is jerk-bounded for the slots
