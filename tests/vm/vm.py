@@ -58,6 +58,7 @@ GUEST_OUT = "/tmp/vm-out"
 STATUS_MARK = "VM-EXIT-STATUS"
 EXIT_VM_FAILED = 125
 EXIT_UNAVAILABLE = 77
+POWEROFF_WAIT = 10.0      # s the guest has, after its status line, to power off by itself
 QEMU = "qemu-system-x86_64"
 BUSYBOX_CANDIDATES = ("/bin/busybox", "/usr/bin/busybox")
 
@@ -306,13 +307,19 @@ def run(command: str, out: Path | None = None, timeout: float = 900.0, mem: int 
         return (EXIT_VM_FAILED if status is None else status), "\n".join(lines)
     finally:
         if proc is not None:
-            if proc.poll() is None:
-                try:
-                    proc.wait(timeout=0 if sys.exc_info()[0] else 10)   # poweroff -f is on its way
-                except subprocess.TimeoutExpired:
+            try:
+                if proc.poll() is None:
+                    try:
+                        proc.wait(timeout=0 if sys.exc_info()[0] else POWEROFF_WAIT)  # poweroff -f is on its way
+                    except subprocess.TimeoutExpired:
+                        pass
+            finally:
+                # also when a signal (a SIGTERM handler's exception) ends the wait above: a
+                # qemu left behind keeps two emulated CPUs spinning on the host's cores
+                if proc.poll() is None:
                     os.kill(proc.pid, signal.SIGKILL)
                     proc.wait()
-            proc.stdout.close()
+                proc.stdout.close()
         if not keep_out:
             shutil.rmtree(out, ignore_errors=True)
         shutil.rmtree(work, ignore_errors=True)
