@@ -54,24 +54,28 @@ def main(argv: list[str]) -> int:
 def _whole_suite() -> int:
     """Every test, in two phases, to fit CI's 25 minutes on 2 cores:
 
-    1. the in-process tests on two xdist workers; with FORMATION_VM=1 the SocketCAN VM test
-       (tests/vm) beside them, and they at nice 19: the guest's clock is then the only
-       timing-sensitive thing running, and nice gives it the CPU first;
+    1. the in-process tests on two xdist workers, and beside them the SocketCAN VM test
+       (tests/vm, unless FORMATION_VM=0; it skips with one line on a machine without qemu):
+       they run at nice 19, so the guest's clock is the only timing-sensitive thing running
+       and gets the CPU first;
     2. the multi-process tests, one at a time: each holds its robots' rate on its own clock,
        and two at once would overload two cores.
     """
     pytest = [str(PY), "-m", "pytest"]
-    fast = [*pytest, "-m", "not slow", "-n", "2", "--ignore=tests/vm"]
+    vm_test = "tests/vm/test_socketcan_vm.py"
+    fast = [*pytest, "-m", "not slow", "-n", "2", "--durations=10", f"--ignore={vm_test}"]
+    slow = [*pytest, "-m", "slow", "--durations=20", f"--ignore={vm_test}"]
     rcs = {}
-    slow = [*pytest, "-m", "slow", "--ignore=tests/vm"]
-    if os.environ.get("FORMATION_VM") == "1":
+    if os.environ.get("FORMATION_VM") != "0":
         vm_log = ROOT / ".pytest-vm.log"
         with open(vm_log, "w") as log:
-            vm = subprocess.Popen([*pytest, "tests/vm", "-p", "no:cacheprovider"], cwd=ROOT,
-                                  stdout=log, stderr=subprocess.STDOUT)
-            rcs["in-process"] = subprocess.call(["nice", "-n", "19", *fast], cwd=ROOT)
-            rcs["vm"] = vm.wait()
-        print(f"\n----- tests/vm (run beside the in-process tests; log {vm_log.name}) -----")
+            vm = subprocess.Popen([*pytest, vm_test, "-p", "no:cacheprovider", "-rs", "-s"],
+                                  cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+            try:
+                rcs["in-process"] = subprocess.call(["nice", "-n", "19", *fast], cwd=ROOT)
+            finally:
+                rcs["vm"] = vm.wait()
+        print(f"\n----- {vm_test} (run beside the in-process tests; log {vm_log.name}) -----")
         print(vm_log.read_text(), end="", flush=True)
     else:
         rcs["in-process"] = subprocess.call(fast, cwd=ROOT)

@@ -1,19 +1,22 @@
-"""The stack over real SocketCAN (vcan) in a Linux VM (tests/vm/vm.py), against the loopback
-fallback bus in the same VM image, and a link taken down mid-run (issue 17).
+"""The stack over real SocketCAN (vcan) in a Linux VM (tests/vm/vm.py), a link taken down
+mid-run, and (FORMATION_VM_FULL=1) the same run on the loopback fallback bus in a second boot
+of the same image, compared (issue 17).
 
-Two VM boots, side by side, one emulated CPU each: one runs tests/vm/guest.py's socketcan
-and errors steps, the other its udp and bench steps; each writes its results to its own
-output share, and this side decodes and asserts.  The VM needs the Debian packages .ci/run
-installs (qemu-system-x86, linux-image-amd64, busybox-static, can-utils); without them the
-test skips with one line saying which is missing.  A VM that is there but fails to boot, or
-a guest step that fails, is a failure, not a skip.  Opt-in (FORMATION_VM=1): make.py then
-runs it beside the in-process tests, which run at nice 19.
+CI runs the SocketCAN boot: tests/vm/guest.py's socketcan and errors steps write their results
+to the boot's output share, and this side decodes and asserts.  The fallback boot (udp and
+bench steps) takes as long again, which CI's 25 minutes do not have; run it with
+FORMATION_VM_FULL=1 (its figures are in the README).  The VM needs the Debian packages
+.ci/run installs (qemu-system-x86, linux-image-amd64, busybox-static, can-utils); without
+them, or with FORMATION_VM=0, the test skips with one line saying why.  A VM that is there
+but fails to boot, or a guest step that fails, is a failure, not a skip.  make.py runs it
+beside the in-process tests, which then run at nice 19.
 
-Speed: FORMATION_VM_SPEED (default 0.05x: the clock two emulated TCG CPUs hold for the
-plant and three robots on a quiet host; at 0.5x a robot saw 7 of its 50 encoder frames a
-second).  FORMATION_VM_SMP (default 2) emulated CPUs per boot, FORMATION_VM_PARALLEL (0:
-one boot after the other; 1: side by side, for FORMATION_VM_SMP=1, which did not hold 0.05x
-here), FORMATION_VM_TIMEOUT (1200 s), FORMATION_VM_ECHO=1 shows the consoles live.
+Speed: FORMATION_VM_SPEED (default 0.05x: on a quiet host two emulated TCG CPUs ran the plant
+and three robots with 0 overruns, tick exec p99 31 ms of the 200 ms wall period).
+FORMATION_VM_SMP (default 2) emulated CPUs per boot, FORMATION_VM_PARALLEL=1 runs the two
+boots side by side, FORMATION_VM_TIMEOUT (1200 s), FORMATION_VM_ECHO=1 shows the consoles
+live, FORMATION_VM_REUSE=DIR asserts on the output of an earlier run (DIR/<boot>/guest.json)
+instead of booting.
 """
 from __future__ import annotations
 
@@ -97,7 +100,9 @@ def close_to_simulate(m: dict, simm: dict, robots) -> list[str]:
     return bad
 
 
-OPT_IN = os.environ.get("FORMATION_VM") == "1"
+OFF = os.environ.get("FORMATION_VM") == "0"
+FULL = os.environ.get("FORMATION_VM_FULL") == "1"
+REUSE = os.environ.get("FORMATION_VM_REUSE")
 INSTALL_WAIT = 900.0            # s: .ci/run installs the VM packages while the venv is built
 
 
@@ -113,7 +118,8 @@ def _wait_for_install() -> None:
 
 
 # One VM boot per run, so that neither run inherits what the other left in the guest.
-BOOTS = {"socketcan": "socketcan,errors", "udp": "udp,bench"}
+BOOTS = {"socketcan": "socketcan,errors", **({"udp": "udp,bench"} if FULL else {})}
+NOT_FULL = "the fallback-bus boot is FORMATION_VM_FULL=1 (as long again as the SocketCAN boot)"
 PARALLEL = os.environ.get("FORMATION_VM_PARALLEL", "0") == "1"
 
 
@@ -129,30 +135,40 @@ def _boot(name: str, steps: str, out: Path, ver: str) -> dict:
     return g
 
 
+def _reused(name: str, out: Path) -> dict:
+    g = json.loads((out / "guest.json").read_text())
+    g["_out"] = {k: out for k in BOOTS[name].split(",")}
+    return g
+
+
 @pytest.fixture(scope="module")
 def guest(tmp_path_factory):
-    if not OPT_IN:        # 10 min, and not yet holding its clock on a busy machine (issue 17)
-        pytest.skip("the SocketCAN VM test is opt-in: FORMATION_VM=1 (issue 17)")
-    _wait_for_install()
-    try:
-        ver, *_ = vm.find_setup()
-    except vm.Unavailable as e:
-        pytest.skip(f"no VM on this machine: {e}")
-    root = tmp_path_factory.mktemp("vm")
-    outs = {name: root / name for name in BOOTS}
-    if PARALLEL:
-        from concurrent.futures import ThreadPoolExecutor
-        with ThreadPoolExecutor(len(BOOTS)) as ex:
-            futs = {n: ex.submit(_boot, n, st, outs[n], ver) for n, st in BOOTS.items()}
-            boots = {n: f.result() for n, f in futs.items()}
+    if OFF:
+        pytest.skip("the SocketCAN VM test is off: FORMATION_VM=0")
+    if REUSE:
+        boots = {n: _reused(n, Path(REUSE) / n) for n in BOOTS}
     else:
-        boots = {n: _boot(n, st, outs[n], ver) for n, st in BOOTS.items()}
+        _wait_for_install()
+        try:
+            ver, *_ = vm.find_setup()
+        except vm.Unavailable as e:
+            pytest.skip(f"no VM on this machine: {e}")
+        root = tmp_path_factory.mktemp("vm")
+        outs = {name: root / name for name in BOOTS}
+        if PARALLEL and len(BOOTS) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+            with ThreadPoolExecutor(len(BOOTS)) as ex:
+                futs = {n: ex.submit(_boot, n, st, outs[n], ver) for n, st in BOOTS.items()}
+                boots = {n: f.result() for n, f in futs.items()}
+        else:
+            boots = {n: _boot(n, st, outs[n], ver) for n, st in BOOTS.items()}
     g = dict(boots["socketcan"])
-    for k in ("udp", "bench", "before_udp"):
-        if k in boots["udp"]:
-            g[k] = boots["udp"][k]
-    g["step_wall"] = {**boots["socketcan"]["step_wall"], **boots["udp"]["step_wall"]}
-    g["_out"] = {**boots["socketcan"]["_out"], **boots["udp"]["_out"]}
+    if "udp" in boots:
+        for k in ("udp", "bench", "before_udp"):
+            if k in boots["udp"]:
+                g[k] = boots["udp"][k]
+        g["step_wall"] = {**boots["socketcan"]["step_wall"], **boots["udp"]["step_wall"]}
+        g["_out"] = {**boots["socketcan"]["_out"], **boots["udp"]["_out"]}
     return g
 
 
@@ -187,66 +203,105 @@ def _compared(scn, guest):
     return [r for r in scn.robots if r.id != guest["fault_robot"]]
 
 
-def test_stack_over_socketcan_matches_simulate_and_fallback(guest):
-    """Robots 1 and 2 (robot 3's link goes down mid-run in the SocketCAN run: see below)."""
+# what a robot and the plant put on a robot's link, per axis node (2 id, 2 id + 1)
+AXIS_KINDS = {"Heartbeat", "Set_Axis_State", "Set_Controller_Mode", "Clear_Errors",
+              "Get_Encoder_Estimates", "Set_Input_Torque"}
+
+
+def _check_run(guest, name: str, simm: dict, scn) -> dict:
+    res = guest[name]
+    assert res["rc"] == 0, _why(res)
+    m = _metrics(guest, name)
+    assert m["complete"], m.get("incomplete_reason")
+    assert m["collisions"] == 0 and m["envelope_violations"] == 0
+    leader = scn.leaders[0].id
+    assert m["robots"][str(leader)]["reached_goal"], m["robots"][str(leader)]
+    bad = close_to_simulate(m, simm, _compared(scn, guest))
+    assert bad == [], f"{name}: {bad}"
+    return m
+
+
+def _summary(name: str, m: dict, simm: dict, scn, guest) -> str:
+    leader = str(scn.leaders[0].id)
+    fol = [r.id for r in _compared(scn, guest) if r.role == "follower"]
+    lr = m["launch"]["robots"]
+    return (f"  {name}: overruns {m['launch']['overruns_total']}, leader at goal "
+            f"{m['robots'][leader]['time_to_goal']} (simulate {simm['robots'][leader]['time_to_goal']}), "
+            f"leader rmse x/y {m['robots'][leader]['rmse_x']:.2g}/{m['robots'][leader]['rmse_y']:.2g}, "
+            "follower formation error rms "
+            + ", ".join(f"{m['robots'][str(f)]['formation_error_rms']:.4f}" for f in fol)
+            + " (simulate " + ", ".join(f"{simm['robots'][str(f)]['formation_error_rms']:.4f}" for f in fol)
+            + "), robot exec p50 / p99 ms " + ", ".join(
+                f"{lr[str(r.id)]['exec_ms']['p50']:.1f} / {lr[str(r.id)]['exec_ms']['p99']:.1f}"
+                for r in scn.robots if (lr.get(str(r.id)) or {}).get("exec_ms")))
+
+
+def test_stack_over_socketcan_matches_simulate(guest):
+    """Robots 1 and 2 (robot 3's link goes down mid-run: see below) against `formation
+    simulate`; the frames of every axis on the wire, from can-utils' candump."""
     from formation.scenario import load
     scn = load(SCENARIO)
     simm = simulate()
+    m = _check_run(guest, "socketcan", simm, scn)
     rate = scn.control["rate_hz"]
-    leader = scn.leaders[0].id
-    compared = _compared(scn, guest)
-    summary = {}
-    for name in ("socketcan", "udp"):
-        res = guest[name]
-        assert res["rc"] == 0, _why(res)
-        m = _metrics(guest, name)
-        assert m["complete"], m.get("incomplete_reason")
-        assert m["collisions"] == 0 and m["envelope_violations"] == 0
-        assert m["robots"][str(leader)]["reached_goal"], m["robots"][str(leader)]
-        bad = close_to_simulate(m, simm, compared)
-        assert bad == [], f"{name}: {bad}"
-        summary[name] = m
+    sc = decode_log(guest["_out"]["socketcan"] / guest["socketcan"]["candump"])
+    assert {f[1] for f in sc} == {f"vcan{r.id}" for r in scn.robots}
+    kinds = {(who, name) for _, _, who, name, _ in sc}
+    r_sc = rates(sc, SPEED)
+    report = []
+    for r in scn.robots:
+        for node in (2 * r.id, 2 * r.id + 1):
+            missing = {k for k in AXIS_KINDS if (node, k) not in kinds}
+            assert not missing, f"robot {r.id} node {node}: no {sorted(missing)} on vcan{r.id}"
+            for kind in CYCLIC:
+                a = r_sc[(node, kind)]
+                report.append(f"node {node} {kind}: {a['median_hz']:.1f} Hz median, "
+                              f"{a['span_hz']:.1f} Hz over its span ({a['n']} frames)")
+                # every axis at the control rate on the wire (candump: kernel timestamps)
+                assert abs(a["median_hz"] - rate) < 0.1 * rate, report[-1]
+                if r in _compared(scn, guest):
+                    assert a["span_hz"] > 0.8 * rate, report[-1]
+    print(f"\nVM at {SPEED}x, {SMP} CPUs, kernel {guest['kernel']}, step wall s {guest['step_wall']}:")
+    print(_summary("socketcan", m, simm, scn, guest))
+    print("  " + "\n  ".join(report))
+
+
+def test_socketcan_and_fallback_agree(guest):
+    """The same scenario and speed on the loopback fallback bus, in its own boot of the same
+    image: the same metrics (within the launch-vs-simulate tolerance), frame kinds and counts."""
+    if "udp" not in guest:
+        pytest.skip(NOT_FULL)
+    from formation.scenario import load
+    scn = load(SCENARIO)
+    simm = simulate()
+    summary = {name: _check_run(guest, name, simm, scn) for name in ("socketcan", "udp")}
     # the frames: real candump on vcan, the launcher's logger on the fallback
     sc = decode_log(guest["_out"]["socketcan"] / guest["socketcan"]["candump"])
     udp = [f for r in scn.robots
            for f in decode_log(guest["_out"]["udp"] / "udp" / "run" / f"can-robot{r.id}.log")]
-    assert {f[1] for f in sc} == {f"vcan{r.id}" for r in scn.robots}
     kinds_sc = {(who, name) for _, _, who, name, _ in sc}
     kinds_udp = {(who, name) for _, _, who, name, _ in udp}
     assert kinds_sc == kinds_udp, (kinds_sc ^ kinds_udp)
     r_sc, r_udp = rates(sc, SPEED), rates(udp, SPEED)
     report = []
-    for r in scn.robots:
+    for r in _compared(scn, guest):
         for node in (2 * r.id, 2 * r.id + 1):
             for kind in CYCLIC:
-                a, b = r_sc.get((node, kind)), r_udp.get((node, kind))
-                assert a is not None and b is not None, (node, kind)
+                a, b = r_sc[(node, kind)], r_udp[(node, kind)]
                 report.append(f"node {node} {kind}: socketcan {a['median_hz']:.1f} Hz "
                               f"({a['n']} frames), fallback {b['median_hz']:.1f} Hz ({b['n']})")
-                # every axis at the control rate on the wire (candump: kernel timestamps);
                 # the fallback's log has the launcher's receive times (a Python thread that
-                # takes frames in bursts), so there the count is compared, not the spacing
-                assert abs(a["median_hz"] - rate) < 0.1 * rate, report[-1]
-                if r in compared:
-                    assert a["span_hz"] > 0.8 * rate, report[-1]
-                    assert abs(a["n"] - b["n"]) < 0.15 * max(a["n"], b["n"]), report[-1]
+                # takes frames in bursts), so the count is compared, not the spacing
+                assert abs(a["n"] - b["n"]) < 0.15 * max(a["n"], b["n"]), report[-1]
     print(f"\nVM at {SPEED}x, {SMP} CPUs, kernel {guest['kernel']}, step wall s {guest['step_wall']}:")
-    fol = [r.id for r in compared if r.role == "follower"]
     for name, m in summary.items():
-        lr = m["launch"]["robots"]
-        print(f"  {name}: overruns {m['launch']['overruns_total']}, leader at goal "
-              f"{m['robots'][str(leader)]['time_to_goal']} (simulate {simm['robots'][str(leader)]['time_to_goal']}), "
-              f"leader rmse x/y {m['robots'][str(leader)]['rmse_x']:.2g}/{m['robots'][str(leader)]['rmse_y']:.2g}, "
-              "follower formation error rms "
-              + ", ".join(f"{m['robots'][str(f)]['formation_error_rms']:.4f}" for f in fol)
-              + " (simulate " + ", ".join(f"{simm['robots'][str(f)]['formation_error_rms']:.4f}" for f in fol)
-              + "), robot exec p50 ms " + ", ".join(
-                  f"{lr[str(r.id)]['exec_ms']['p50']:.1f}" for r in scn.robots
-                  if (lr.get(str(r.id)) or {}).get("exec_ms")))
+        print(_summary(name, m, simm, scn, guest))
     print("  " + "\n  ".join(report))
 
 
 def test_cost_per_frame_of_each_bus(guest):
+    if "bench" not in guest:
+        pytest.skip(NOT_FULL)
     b = guest["bench"]
     for bus in ("socketcan", "formation_udp"):
         assert b[bus]["received"] == b[bus]["frames"], b
