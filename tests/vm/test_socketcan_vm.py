@@ -203,9 +203,11 @@ def _compared(scn, guest):
     return [r for r in scn.robots if r.id != guest["fault_robot"]]
 
 
-# what a robot and the plant put on a robot's link, per axis node (2 id, 2 id + 1)
+# what a robot and the plant put on a robot's link, per axis node (2 id, 2 id + 1) and per
+# robot (the plant's localisation Pose, the robot's Robot_Status)
 AXIS_KINDS = {"Heartbeat", "Set_Axis_State", "Set_Controller_Mode", "Clear_Errors",
               "Get_Encoder_Estimates", "Set_Input_Torque"}
+ROBOT_KINDS = {"Pose", "Robot_Status"}
 
 
 def _check_run(guest, name: str, simm: dict, scn) -> dict:
@@ -250,6 +252,8 @@ def test_stack_over_socketcan_matches_simulate(guest):
     r_sc = rates(sc, SPEED)
     report = []
     for r in scn.robots:
+        missing = {k for k in ROBOT_KINDS if (r.id, k) not in kinds}
+        assert not missing, f"robot {r.id}: no {sorted(missing)} on vcan{r.id}"
         for node in (2 * r.id, 2 * r.id + 1):
             missing = {k for k in AXIS_KINDS if (node, k) not in kinds}
             assert not missing, f"robot {r.id} node {node}: no {sorted(missing)} on vcan{r.id}"
