@@ -35,13 +35,14 @@ from __future__ import annotations
 import errno
 import logging
 import os
+import select
 import socket
 import struct
 import time
 
 import can
 
-from protocol.can_codec import message_of, raw_of
+from protocol.can_codec import CAN_RTR_FLAG, message_of, raw_of
 
 try:                                   # python-can's SocketCAN module is Linux-only in places
     from can.interfaces.socketcan import SocketcanBus
@@ -140,6 +141,34 @@ class LinkSocketcanBus(SocketcanBus):
             return None
         return parse_can_frame(bytes(self._frame[:n]))
 
+    def send_raw_many(self, frames, timeout: float | None = None) -> None:
+        """Raw frames (can_id, dlc, data), in order, as python-can's ``send`` writes each
+        (the same struct can_frame bytes, the same wait for the socket, the same
+        CanOperationError), without a can.Message per frame.  A remote frame, a payload
+        over 8 bytes or a bus bound to every interface goes python-can's own way."""
+        wait = 0.0 if timeout is None else timeout
+        for can_id, dlc, data in frames:
+            if can_id & CAN_RTR_FLAG or len(data) > 8 or self.channel == "":
+                self.send(message_of(can_id, dlc, data), timeout)
+            else:
+                self._send_frame(_TX_FRAME.pack(can_id, len(data), 0, dlc, data), wait)
+
+    def _send_frame(self, frame: bytes, wait: float) -> None:
+        """python-can's ``SocketcanBus.send`` loop on a built frame."""
+        started, left = time.time(), wait
+        while left >= 0:
+            if not select.select((), (self.socket,), (), left)[1]:
+                break
+            try:
+                sent = self.socket.send(frame)
+            except OSError as e:
+                raise can.CanOperationError(f"Failed to transmit: {e.strerror}", e.errno) from e
+            if sent == len(frame):
+                return
+            frame = frame[sent:]
+            left = wait - (time.time() - started)
+        raise can.CanOperationError("Transmit buffer full")
+
     def _recv_internal(self, timeout):
         try:
             msg, filtered = super()._recv_internal(timeout)
@@ -157,6 +186,7 @@ class LinkSocketcanBus(SocketcanBus):
 
 CANFD_MTU = 72
 _CAN_FRAME = struct.Struct("=IBB1xB")          # can_id, len, flags, len8_dlc (linux/can.h)
+_TX_FRAME = struct.Struct("=IBB1xB8s")         # ... and the payload, zero-padded to 8
 _FD_DLC = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
 

@@ -370,3 +370,43 @@ def test_fault_bus_raw_path_equals_the_message_path():
             "tx_delay"} <= set(a.counts)
     send_raw(a, [(0x123, 1, b"\x01")])                 # no fault at t = 6: straight through
     assert cc.raw_of(a.bus.tx[-1]) == (0x123, 1, b"\x01")
+
+
+class SendSocket(FakeCanSocket):
+    """send records what python-can or the raw path writes; ``error`` fails it."""
+
+    def __init__(self):
+        super().__init__()
+        self.sent = []
+
+    def send(self, data):
+        if self.error is not None:
+            raise OSError(self.error, os.strerror(self.error))
+        self.sent.append(bytes(data))
+        return len(data)
+
+
+def test_socketcan_send_raw_many_writes_python_can_s_bytes():
+    """What the robots' torque bursts and the plant's sensor bursts write on SocketCAN: the
+    same struct can_frame bytes as python-can's send of the same frame as a can.Message
+    (random ids, flags, DLCs, payloads; a remote frame takes python-can's own path)."""
+    rng = random.Random(11)
+    raw_bus, msg_bus = fake_socketcan(), fake_socketcan()
+    raw_bus.socket, msg_bus.socket = SendSocket(), SendSocket()
+    try:
+        frames = [cc.raw_of(random_message(rng)) for _ in range(3000)]
+        for i in range(0, len(frames), 3):
+            raw_bus.send_raw_many(frames[i:i + 3])
+            for f in frames[i:i + 3]:
+                pcsc.SocketcanBus.send(msg_bus, cc.message_of(*f))
+        assert raw_bus.socket.sent == msg_bus.socket.sent
+        assert len(raw_bus.socket.sent) == len(frames)
+        send_raw(raw_bus, [(0x02E, 4, bytes(4))])                  # protocol.bus.send_raw's way
+        assert raw_bus.socket.sent[-1] == pcsc.build_can_frame(cc.message_of(0x02E, 4, bytes(4)))
+        raw_bus.socket.error = errno.ENETDOWN                      # the link down: as python-can
+        with pytest.raises(can.CanOperationError) as e:
+            raw_bus.send_raw_many([(0x02E, 4, bytes(4))])
+        assert e.value.error_code == errno.ENETDOWN
+    finally:
+        raw_bus.socket.close()
+        msg_bus.socket.close()

@@ -199,31 +199,50 @@ def _launch(name: str, d: Path, bus: str, speed: float, fault: bool) -> dict:
 
 def bench(n: int, rounds: int = 5) -> dict:
     """Per frame: wall and CPU (this process) of one send plus the matching receive, between
-    two bus objects on one channel; ``rounds`` rounds of ``n`` frames, the two buses
-    alternating (a disturbance of the VM hits both), the least disturbed round kept."""
+    two bus objects on one channel, two ways: python-can's message path (``send`` /
+    ``recv``) and the raw path the loops use (``protocol.bus.send_raw`` / ``raw_receiver``);
+    ``rounds`` rounds of ``n`` frames, the buses and paths alternating (a disturbance of the
+    VM hits all), the least disturbed round kept."""
     import can
 
-    from protocol.bus import open_bus
+    from protocol.bus import open_bus, raw_receiver, send_raw
     buses = {"socketcan": "vcan1", "formation_udp": "vmbench"}
     pairs = {b: (open_bus(interface=b, channel=ch), open_bus(interface=b, channel=ch))
              for b, ch in buses.items()}
     msg = can.Message(arbitration_id=0x02E, data=bytes(4), is_extended_id=False)
-    res = {b: {"frames": 0, "received": 0, "wall_us": [], "cpu_us": []} for b in buses}
+    raw = (0x02E, 4, bytes(4))
+
+    def message_path(tx, rx) -> bool:
+        tx.send(msg)
+        return rx.recv(1.0) is not None
+
+    def raw_path(tx, rx_raw) -> bool:
+        send_raw(tx, (raw,))
+        deadline = time.monotonic() + 1.0
+        while (f := rx_raw()) is None:          # never blocks: poll, as the loops drain
+            if time.monotonic() > deadline:
+                return False
+        return True
+    paths = {"message": message_path, "raw": raw_path}
+    keys = [(b, pth) for b in buses for pth in paths]
+    res = {f"{b} {pth}": {"frames": 0, "received": 0, "wall_us": [], "cpu_us": []}
+           for b, pth in keys}
+    args = {b: (tx, rx, raw_receiver(rx)) for b, (tx, rx) in pairs.items()}
     try:
-        for b, (tx, rx) in pairs.items():          # warm up
+        for b, pth in keys:                     # warm up
+            tx, rx, rx_raw = args[b]
             for _ in range(50):
-                tx.send(msg)
-                rx.recv(1.0)
+                paths[pth](tx, rx if pth == "message" else rx_raw)
         for _ in range(rounds):
-            for b, (tx, rx) in pairs.items():
+            for b, pth in keys:
+                tx, rx, rx_raw = args[b]
+                one, other = paths[pth], (rx if pth == "message" else rx_raw)
                 got = 0
                 w0, c0 = time.perf_counter(), time.process_time()
                 for _ in range(n):
-                    tx.send(msg)
-                    if rx.recv(1.0) is not None:
-                        got += 1
+                    got += one(tx, other)
                 w, c = time.perf_counter() - w0, time.process_time() - c0
-                r = res[b]
+                r = res[f"{b} {pth}"]
                 r["frames"] += n
                 r["received"] += got
                 r["wall_us"].append(w / n * 1e6)
@@ -232,10 +251,10 @@ def bench(n: int, rounds: int = 5) -> dict:
         for tx, rx in pairs.values():
             tx.shutdown()
             rx.shutdown()
-    for b, r in res.items():
+    for k, r in res.items():
         r["wall_us_per_frame"] = min(r["wall_us"])
         r["cpu_us_per_frame"] = min(r["cpu_us"])
-        print(f"[bench] {b}: {r['wall_us_per_frame']:.0f} us wall, {r['cpu_us_per_frame']:.0f} us CPU "
+        print(f"[bench] {k}: {r['wall_us_per_frame']:.0f} us wall, {r['cpu_us_per_frame']:.0f} us CPU "
               f"per frame (send + receive; best of {rounds} rounds of {n}: "
               + ", ".join(f"{x:.0f}" for x in r["wall_us"]) + ")", flush=True)
     return res

@@ -308,7 +308,9 @@ def test_cost_per_frame_of_each_bus(guest):
         pytest.skip(NOT_FULL)
     b = guest["bench"]
     for bus in ("socketcan", "formation_udp"):
-        assert b[bus]["received"] == b[bus]["frames"], b
+        for path in ("message", "raw"):
+            r = b[f"{bus} {path}"]
+            assert r["received"] == r["frames"], (bus, path, r)
     print("\nper frame (send + receive, one process, in the VM, best round): "
           + ", ".join(f"{k} {v['wall_us_per_frame']:.0f} us wall / {v['cpu_us_per_frame']:.0f} us CPU"
                       for k, v in b.items()))
