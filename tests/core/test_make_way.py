@@ -6,6 +6,7 @@ import math
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
+from benchmarks.standing_still import first_arrival
 from formation import sim, worlds
 from formation.core.make_way import HORIZON, MakeWay
 from formation.core.planner import WAIT_FROM, WAIT_SPAN, LeaderPlanner
@@ -250,7 +251,9 @@ def test_crossing_worlds_a_few_draws():
     of a mover and stopped in its way; 191 and 58: two movers, the sides chosen one by one
     sent the robot back and forth between them; 281: it crossed in front of a near mover
     (test_between_two_movers...); movers-20: the leader held waiting for a
-    follower stood in a mover's way."""
+    follower stood in a mover's way.  A crossing run must outlast the first mover's arrival
+    at the team's places (benchmarks/standing_still.py's rule): before the end rule waited
+    for the movers, every crossing run ended before any mover came, and passed."""
     for family, seed in (("crossing", 0), ("crossing", 34), ("crossing", 58),
                          ("crossing", 96), ("crossing", 191), ("crossing", 281),
                          ("movers", 20)):
@@ -258,3 +261,5 @@ def test_crossing_worlds_a_few_draws():
         r, m = _run(scn)
         assert m["collisions"] == 0, (scn.name, m["min_obstacle_clearance"])
         assert m["outcomes"]["1"] == "reached", scn.name
+        if family == "crossing":        # not a pass by ending early: the movers came
+            assert r.sim_time > first_arrival(scn), (scn.name, r.sim_time, first_arrival(scn))
