@@ -1,8 +1,9 @@
 """tests/vm/vm.py's teardown without qemu: a fake 'qemu' (a shell that ignores SIGTERM) must
 be gone by pid whatever ends the run -- the timeout, or a signal that lands while the run is
 already waiting for the guest to power off (the harness's SIGTERM handler raises
-KeyboardInterrupt).  A qemu left behind keeps emulated CPUs spinning on the host's cores;
-one did, for 10 minutes, under the next VM test's timing."""
+KeyboardInterrupt) -- and its temporary directory with it.  A qemu left behind keeps
+emulated CPUs spinning on the host's cores; one did, for 10 minutes, under the next VM
+test's timing."""
 from __future__ import annotations
 
 import os
@@ -21,7 +22,9 @@ def fake_qemu(monkeypatch, tmp_path):
     pidfile = tmp_path / "pid"
     monkeypatch.setattr(vm, "POWEROFF_WAIT", 0.5)
     monkeypatch.setattr(vm, "find_setup", lambda kernel=None: ("0-test", tmp_path, {}, "bb", "q"))
-    monkeypatch.setattr(vm, "build_initramfs", lambda dest, *a, **k: Path(dest).write_bytes(b""))
+    monkeypatch.setattr(vm, "build_initramfs", lambda dest, *a, **k: (
+        work.append(Path(dest).parent), Path(dest).write_bytes(b"")))
+    work = []
     monkeypatch.setattr(vm, "qemu_command", lambda *a, **k: [
         "sh", "-c", f"trap '' TERM INT; echo $$ > {pidfile}; echo booting; "
         "while :; do sleep 0.05; done"])
@@ -32,7 +35,7 @@ def fake_qemu(monkeypatch, tmp_path):
             super().__init__(*a, **k)
             started.append(self)
     monkeypatch.setattr(vm.subprocess, "Popen", Popen)
-    yield started
+    yield started, work
     for p in started:              # whatever the test saw, leave nothing running
         if p.poll() is None:
             p.kill()
@@ -43,10 +46,16 @@ def _gone(p: subprocess.Popen) -> bool:
     return p.poll() is not None
 
 
+def _cleaned(work: list[Path]) -> bool:
+    """The run's temporary directory (initramfs, output share) is removed."""
+    return len(work) == 1 and not work[0].exists()
+
+
 def test_timeout_kills_the_guest(fake_qemu):
+    started, work = fake_qemu
     rc, console = vm.run("true", timeout=0.5, echo=None)
     assert rc == vm.EXIT_VM_FAILED and "timeout" in console
-    assert fake_qemu and _gone(fake_qemu[0])
+    assert started and _gone(started[0]) and _cleaned(work)
 
 
 def test_a_signal_during_the_poweroff_wait_still_kills_the_guest(fake_qemu, monkeypatch):
@@ -60,9 +69,11 @@ def test_a_signal_during_the_poweroff_wait_still_kills_the_guest(fake_qemu, monk
             raise KeyboardInterrupt
         return base_wait(self, timeout)
     monkeypatch.setattr(cls, "wait", wait)
+    started, work = fake_qemu
     with pytest.raises(KeyboardInterrupt):
         vm.run("true", timeout=0.5, echo=None)
-    p = fake_qemu[0]
+    p = started[0]
     assert _gone(p), f"the fake qemu (pid {p.pid}) outlived the run"
+    assert _cleaned(work), f"{work} left behind"
     with pytest.raises(ProcessLookupError):
         os.kill(p.pid, 0)

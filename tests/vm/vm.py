@@ -306,23 +306,24 @@ def run(command: str, out: Path | None = None, timeout: float = 900.0, mem: int 
         sel.close()
         return (EXIT_VM_FAILED if status is None else status), "\n".join(lines)
     finally:
-        if proc is not None:
-            try:
-                if proc.poll() is None:
-                    try:
-                        proc.wait(timeout=0 if sys.exc_info()[0] else POWEROFF_WAIT)  # poweroff -f is on its way
-                    except subprocess.TimeoutExpired:
-                        pass
-            finally:
-                # also when a signal (a SIGTERM handler's exception) ends the wait above: a
-                # qemu left behind keeps two emulated CPUs spinning on the host's cores
+        try:
+            if proc is not None and proc.poll() is None:
+                try:
+                    proc.wait(timeout=0 if sys.exc_info()[0] else POWEROFF_WAIT)  # poweroff -f is on its way
+                except subprocess.TimeoutExpired:
+                    pass
+        finally:
+            # also when a signal (a SIGTERM handler's exception) ends the wait above: a qemu
+            # left behind keeps two emulated CPUs spinning on the host's cores, and its
+            # initramfs stays in /tmp
+            if proc is not None:
                 if proc.poll() is None:
                     os.kill(proc.pid, signal.SIGKILL)
                     proc.wait()
                 proc.stdout.close()
-        if not keep_out:
-            shutil.rmtree(out, ignore_errors=True)
-        shutil.rmtree(work, ignore_errors=True)
+            if not keep_out:
+                shutil.rmtree(out, ignore_errors=True)
+            shutil.rmtree(work, ignore_errors=True)
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]|\x1b[()][A-Z0-9]|\x1bc")
