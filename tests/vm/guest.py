@@ -219,24 +219,22 @@ def bench(n: int, rounds: int = 5) -> dict:
     def raw_path(tx, rx_raw) -> bool:
         send_raw(tx, (raw,))
         deadline = time.monotonic() + 1.0
-        while (f := rx_raw()) is None:          # never blocks: poll, as the loops drain
+        while rx_raw() is None:                 # never blocks: poll, as the loops drain
             if time.monotonic() > deadline:
                 return False
         return True
     paths = {"message": message_path, "raw": raw_path}
-    keys = [(b, pth) for b in buses for pth in paths]
     res = {f"{b} {pth}": {"frames": 0, "received": 0, "wall_us": [], "cpu_us": []}
-           for b, pth in keys}
-    args = {b: (tx, rx, raw_receiver(rx)) for b, (tx, rx) in pairs.items()}
+           for b in buses for pth in paths}
+    # (the path, its sender, its receiver) per key: the raw path receives with raw_receiver
+    ends = {(b, pth): (paths[pth], tx, rx if pth == "message" else raw_receiver(rx))
+            for b, (tx, rx) in pairs.items() for pth in paths}
     try:
-        for b, pth in keys:                     # warm up
-            tx, rx, rx_raw = args[b]
+        for one, tx, other in ends.values():    # warm up
             for _ in range(50):
-                paths[pth](tx, rx if pth == "message" else rx_raw)
+                one(tx, other)
         for _ in range(rounds):
-            for b, pth in keys:
-                tx, rx, rx_raw = args[b]
-                one, other = paths[pth], (rx if pth == "message" else rx_raw)
+            for (b, pth), (one, tx, other) in ends.items():
                 got = 0
                 w0, c0 = time.perf_counter(), time.process_time()
                 for _ in range(n):

@@ -21,6 +21,7 @@ instead of booting.
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -82,7 +83,9 @@ def rates(frames, speed: float) -> dict[tuple[int, str], dict]:
     return res
 
 
+@functools.lru_cache(maxsize=None)
 def simulate() -> dict:
+    """`formation simulate`'s metrics of the scenario (once: both comparisons use them)."""
     from formation import sim
     from formation.metrics import compute_metrics
     from formation.scenario import load
@@ -279,7 +282,8 @@ def test_socketcan_and_fallback_agree(guest):
     from formation.scenario import load
     scn = load(SCENARIO)
     simm = simulate()
-    summary = {name: _check_run(guest, name, simm, scn) for name in ("socketcan", "udp")}
+    # the SocketCAN run is checked by test_stack_over_socketcan_matches_simulate
+    summary = {"socketcan": _metrics(guest, "socketcan"), "udp": _check_run(guest, "udp", simm, scn)}
     # the frames: real candump on vcan, the launcher's logger on the fallback
     sc = decode_log(guest["_out"]["socketcan"] / guest["socketcan"]["candump"])
     udp = [f for r in scn.robots
