@@ -54,10 +54,10 @@ def main(argv: list[str]) -> int:
 def _whole_suite() -> int:
     """Every test, in two phases, to fit CI's 25 minutes on 2 cores:
 
-    1. the in-process tests on two xdist workers; with FORMATION_VM=1 the SocketCAN VM test
-       (tests/vm) beside them, and they at nice 19, so the guest's clock is the only
-       timing-sensitive thing running and gets the CPU first (opt-in: under CI's load it
-       failed 1 of 5 runs at 0.05x);
+    1. the in-process tests on two xdist workers, and the SocketCAN VM test (tests/vm;
+       FORMATION_VM=0 leaves it out, and it skips where there is no qemu) beside them, they
+       at nice 19, so the guest's clock is the only timing-sensitive thing running and
+       gets the CPU first;
     2. the multi-process tests, one at a time: each holds its robots' rate on its own clock,
        and two at once would overload two cores.
     """
@@ -66,7 +66,7 @@ def _whole_suite() -> int:
     fast = [*pytest, "-m", "not slow", "-n", "2", "--durations=10", f"--ignore={vm_test}"]
     slow = [*pytest, "-m", "slow", "--durations=20", f"--ignore={vm_test}"]
     rcs = {}
-    if os.environ.get("FORMATION_VM") == "1":
+    if os.environ.get("FORMATION_VM", "1") == "1":
         vm_log = ROOT / ".pytest-vm.log"
         with open(vm_log, "w") as log:
             vm = subprocess.Popen([*pytest, vm_test, "-p", "no:cacheprovider", "-rs", "-s"],

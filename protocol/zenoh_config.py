@@ -31,6 +31,7 @@ readiness through them.
 from __future__ import annotations
 
 import json
+import os
 import socket
 import threading
 from dataclasses import dataclass
@@ -260,6 +261,9 @@ def run_router(listen: Sequence[str] = DEFAULT_ROUTER_LISTEN, *, connect: Sequen
 
 # --- `python -m protocol.zenoh_config router ...` ----------------------------------------
 
+ROUTER_CLOSE_GRACE = 3.0           # s from SIGTERM to the router's exit, closed or not
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Stand-alone router: prints ``READY <locator> ...`` on stdout once listening."""
     import argparse
@@ -276,7 +280,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = ap.parse_args(argv)
     zenoh.try_init_log_from_env()   # RUST_LOG=... makes the router log (e.g. ACL decisions)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+
+    def on_term(*_) -> None:
+        # a router keeps no records: if closing its session hangs (its clients going at
+        # the same moment, a loaded host), it still ends within ROUTER_CLOSE_GRACE, so a
+        # SIGTERM (the launcher's PDEATHSIG among them) always ends it
+        if not stop.is_set():
+            t = threading.Timer(ROUTER_CLOSE_GRACE, os._exit, (0,))
+            t.daemon = True
+            t.start()
+        stop.set()
+    signal.signal(signal.SIGTERM, on_term)
     cfg = zenoh.Config.from_file(a.config) if a.config else None
 
     def ready(session: zenoh.Session) -> None:

@@ -13,6 +13,7 @@ import json
 import os
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -41,6 +42,27 @@ def _pids(out):
 
 def _left(out):
     return [pid for pid in _pids(out) if pid_alive(pid)]
+
+
+def _left_described(out) -> list[str]:
+    """The children still alive, each with its name, state, kernel wait channel and the end
+    of its log: a test that fails on one says which process hung and where."""
+    info = json.loads((out / "processes.json").read_text())
+    procs = {pid: q for q in info["processes"] for pid in q.get("pids", [q["pid"]])}
+    res = []
+    for pid in _left(out):
+        q = procs.get(pid, {})
+        name = q.get("role", "?") + (f" {q['robot']}" if q.get("robot") is not None else "")
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+            wchan = Path(f"/proc/{pid}/wchan").read_text().strip()
+            threads = len(list(Path(f"/proc/{pid}/task").iterdir()))
+        except OSError:
+            state, wchan, threads = "gone", "", 0
+        log = Path(q.get("log", "/nonexistent"))
+        tail = log.read_text(errors="replace").splitlines()[-3:] if log.is_file() else []
+        res.append(f"{name} pid {pid} state {state} wchan {wchan} threads {threads}; log: {tail}")
+    return res
 
 
 def _metrics(out):
@@ -137,9 +159,16 @@ def test_planned_kill_of_a_follower_runs_to_the_end_with_its_figures_from_truth(
     plant = np.load(out / "plant.npz")
     i3 = [int(i) for i in plant["ids"]].index(3)
     tau3 = plant["tau"][:, i3]
+    # the first hold of at least half the watchdog's timeout: an overrun of the running
+    # robot (skipped, not caught up) holds a torque for a tick or two, the kill for the
+    # watchdog's whole timeout
     held = np.all(tau3[1:] == tau3[:-1], axis=1) & (plant["t"][1:] > 1.0)
-    t_held = float(plant["t"][1:][np.nonzero(held)[0][0]])
-    assert 5.0 <= t_held <= 5.0 + TOL, t_held
+    from formation.scenario import load
+    sc = load(scn)
+    run = int(0.5 * sc.plant["watchdog_timeout"] * sc.control["rate_hz"])
+    long_hold = np.convolve(held, np.ones(run, dtype=int), "valid") == run
+    t_held = float(plant["t"][1:][np.nonzero(long_hold)[0][0]])
+    assert 5.0 <= t_held <= 5.0 + TOL, (t_held, plant["t"][1:][held][:20])
     print(f"\nplanned SIGKILL robot 3 at 5 s: rc {rc}, applied at {f['applied_at']:.3f}; sim_time "
           f"{m['sim_time']:.2f} s; collisions {m['collisions']}, min robot distance "
           f"{m['min_robot_distance']:.3f} m; formation error rms/max robot 2 "
@@ -375,7 +404,7 @@ def test_launcher_killed_leaves_no_process_and_report_rebuilds_the_run(procs, tm
     deadline = time.monotonic() + 10.0
     while _left(out) and time.monotonic() < deadline:
         time.sleep(0.05)                  # bounded wait for the children's own exit
-    assert not _left(out), _left(out)
+    assert not _left(out), _left_described(out)
     assert not (out / "metrics.json").exists()
     r = procs.start(formation_cmd("report", out, "--no-figures"))
     rc = r.wait(timeout=60)

@@ -167,3 +167,40 @@ def test_router_process_reports_ready_and_ends_on_sigterm():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+HUNG_CLOSE = """
+import sys, threading, protocol.zenoh_config as zc
+def run_router(listen, *, stop, ready, config=None, **kw):
+    s = zc.zenoh.open(zc.router_config(listen=listen))
+    ready(s)
+    stop.wait()
+    threading.Event().wait()          # a session close that never returns
+zc.run_router = run_router
+sys.exit(zc.main(sys.argv[1:]))
+"""
+
+
+def test_router_process_ends_on_sigterm_even_if_its_close_hangs():
+    """The launcher's PDEATHSIG is a SIGTERM: a router whose session close hangs (its
+    clients closing at the same moment on a loaded host) must still end, within its grace."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    ep = zc.tcp_endpoint(zc.free_tcp_port())
+    proc = subprocess.Popen([sys.executable, "-c", HUNG_CLOSE, "router", "--listen", ep],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        lines: queue.Queue = queue.Queue()
+        threading.Thread(target=lambda: [lines.put(l) for l in proc.stdout], daemon=True).start()
+        assert lines.get(timeout=10).split() == ["READY", ep]
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=zc.ROUTER_CLOSE_GRACE + 10) == 0
+        assert time.monotonic() - t0 >= zc.ROUTER_CLOSE_GRACE * 0.9   # it did wait for the close
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

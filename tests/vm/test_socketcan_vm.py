@@ -2,18 +2,19 @@
 mid-run, and (FORMATION_VM_FULL=1) the same run on the loopback fallback bus in a second boot
 of the same image, compared (issue 17).
 
-With FORMATION_VM=1 (opt-in: beside CI's phase 1 it failed 1 of 5 runs at 0.05x, the
-leader's rmse 7x simulate's) it runs the SocketCAN boot: tests/vm/guest.py's socketcan and errors steps write their results
-to the boot's output share, and this side decodes and asserts.  The fallback boot (udp and
+It runs the SocketCAN boot (FORMATION_VM=0 leaves it out): tests/vm/guest.py's socketcan
+and errors steps write their results to the boot's output share, and this side decodes and
+asserts.  The fallback boot (udp and
 bench steps) takes as long again, which CI's 25 minutes do not have; run it with
 FORMATION_VM_FULL=1 (its figures are in the README).  The VM needs the Debian packages
 .ci/run installs (qemu-system-x86, linux-image-amd64, busybox-static, can-utils); without
-them, or without FORMATION_VM=1, the test skips with one line saying why.  A VM that is there
+them, or with FORMATION_VM=0, the test skips with one line saying why.  A VM that is there
 but fails to boot, or a guest step that fails, is a failure, not a skip.  make.py runs it
-beside the in-process tests (with FORMATION_VM=1), which then run at nice 19.
+beside the in-process tests, which then run at nice 19.
 
-Speed: FORMATION_VM_SPEED (default 0.05x: on a quiet host two emulated TCG CPUs ran the plant
-and three robots with 0 overruns, tick exec p99 31 ms of the 200 ms wall period).
+Speed: FORMATION_VM_SPEED (default 0.03x: at 0.05x, beside CI's in-process tests, one CI
+run in five had the leader's rmse 7x simulate's after a stall of the emulated CPUs; at 0.03x
+a tick has 333 ms of wall time against exec p99 of 120-160 ms there).
 FORMATION_VM_SMP (default 2) emulated CPUs per boot, FORMATION_VM_PARALLEL=1 runs the two
 boots side by side, FORMATION_VM_TIMEOUT (1200 s), FORMATION_VM_ECHO=1 shows the consoles
 live, FORMATION_VM_REUSE=DIR asserts on the output of an earlier run (DIR/<boot>/guest.json)
@@ -39,7 +40,7 @@ import vm  # noqa: E402
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = ROOT / "tests" / "vm" / "vm-short.toml"
-SPEED = float(os.environ.get("FORMATION_VM_SPEED", "0.05"))
+SPEED = float(os.environ.get("FORMATION_VM_SPEED", "0.03"))
 TIMEOUT = float(os.environ.get("FORMATION_VM_TIMEOUT", "1200"))
 SMP = int(os.environ.get("FORMATION_VM_SMP", "2"))     # per boot
 MEM = int(os.environ.get("FORMATION_VM_MEM", "2048"))  # MB; tmpfs /tmp and /dev/shm live in it
@@ -104,7 +105,7 @@ def close_to_simulate(m: dict, simm: dict, robots) -> list[str]:
     return bad
 
 
-OFF = os.environ.get("FORMATION_VM") != "1"
+OFF = os.environ.get("FORMATION_VM", "1") != "1"
 FULL = os.environ.get("FORMATION_VM_FULL") == "1"
 REUSE = os.environ.get("FORMATION_VM_REUSE")
 INSTALL_WAIT = 900.0            # s: .ci/run installs the VM packages while the venv is built
@@ -148,7 +149,7 @@ def _reused(name: str, out: Path) -> dict:
 @pytest.fixture(scope="module")
 def guest(tmp_path_factory):
     if OFF:
-        pytest.skip("the SocketCAN VM test is opt-in: FORMATION_VM=1 (1 of 5 CI runs failed at 0.05x; issue 17)")
+        pytest.skip("FORMATION_VM=0: the SocketCAN VM test is left out")
     if REUSE:
         boots = {n: _reused(n, Path(REUSE) / n) for n in BOOTS}
     else:
@@ -223,7 +224,8 @@ def _check_run(guest, name: str, simm: dict, scn) -> dict:
     leader = scn.leaders[0].id
     assert m["robots"][str(leader)]["reached_goal"], m["robots"][str(leader)]
     bad = close_to_simulate(m, simm, _compared(scn, guest))
-    assert bad == [], f"{name}: {bad}"
+    # the run's overruns and exec times say whether the emulated CPU held the rate
+    assert bad == [], f"{name}: {bad}\n{_summary(name, m, simm, scn, guest)}"
     return m
 
 
