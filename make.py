@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -51,13 +52,46 @@ def main(argv: list[str]) -> int:
     return _whole_suite()
 
 
+def _lowest_priority() -> None:
+    """In the child before exec: SCHED_IDLE (it runs on what nothing else wants), and nice
+    19 where that policy is not allowed."""
+    os.nice(19)
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+
+
+def _call_in_background(cmd: list[str]) -> int:
+    """``cmd`` at the least CPU share: SCHED_IDLE and nice 19, in a session of its own whose
+    autogroup is at nice 19 too.  With the kernel's autogroup scheduling
+    (sched_autogroup_enabled, on here and in CI) nice ranks processes only within one
+    session's group, and the groups share the CPU equally: qemu, in a session of its own
+    (tests/vm/vm.py), got about half of the two cores beside the nice-19 tests."""
+    proc = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True, preexec_fn=_lowest_priority)
+    try:
+        Path(f"/proc/{proc.pid}/autogroup").write_text("19\n")
+    except OSError:
+        pass                             # no autogroup scheduling: the policy and nice rank it
+    try:
+        return proc.wait()
+    except BaseException:                # Ctrl-C reaches our process group, not its session
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        raise
+
+
 def _whole_suite() -> int:
     """Every test, in two phases, to fit CI's 25 minutes on 2 cores:
 
     1. the in-process tests on two xdist workers, and the SocketCAN VM test (tests/vm;
        FORMATION_VM=0 leaves it out, and it skips where there is no qemu) beside them, they
-       at nice 19, so the guest's clock is the only timing-sensitive thing running and
-       gets the CPU first;
+       in the background (_call_in_background), so the guest's clock is the only
+       timing-sensitive thing running and gets the CPU first;
     2. the multi-process tests, one at a time: each holds its robots' rate on its own clock,
        and two at once would overload two cores.
     """
@@ -72,7 +106,7 @@ def _whole_suite() -> int:
             vm = subprocess.Popen([*pytest, vm_test, "-p", "no:cacheprovider", "-rs", "-s"],
                                   cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
             try:
-                rcs["in-process"] = subprocess.call(["nice", "-n", "19", *fast], cwd=ROOT)
+                rcs["in-process"] = _call_in_background(fast)
             finally:
                 rcs["vm"] = vm.wait()
         print(f"\n----- {vm_test} (run beside the in-process tests; log {vm_log.name}) -----")

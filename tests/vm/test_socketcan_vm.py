@@ -10,7 +10,8 @@ FORMATION_VM_FULL=1 (its figures are in the README).  The VM needs the Debian pa
 .ci/run installs (qemu-system-x86, linux-image-amd64, busybox-static, can-utils); without
 them, or with FORMATION_VM=0, the test skips with one line saying why.  A VM that is there
 but fails to boot, or a guest step that fails, is a failure, not a skip.  make.py runs it
-beside the in-process tests, which then run at nice 19.
+beside the in-process tests, which then run in the background (SCHED_IDLE, nice 19, in an
+autogroup at nice 19: make.py).
 
 Speed: FORMATION_VM_SPEED (default 0.03x: at 0.05x, beside CI's in-process tests, one CI
 run in five had the leader's rmse 7x simulate's after a stall of the emulated CPUs; at 0.03x
