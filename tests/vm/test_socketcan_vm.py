@@ -13,9 +13,8 @@ but fails to boot, or a guest step that fails, is a failure, not a skip.  make.p
 beside the in-process tests, which then run in the background (SCHED_IDLE, nice 19, in an
 autogroup at nice 19: make.py).
 
-Speed: FORMATION_VM_SPEED (default 0.03x: at 0.05x, beside CI's in-process tests, one CI
-run in five had the leader's rmse 7x simulate's after a stall of the emulated CPUs; at 0.03x
-a tick has 333 ms of wall time against exec p99 of 120-160 ms there).
+Speed: FORMATION_VM_SPEED (default 0.03x: 333 ms of wall time per tick; in CI beside the
+in-process tests the robots' tick exec p99 was 40-49 ms, the README's SocketCAN section).
 FORMATION_VM_SMP (default 2) emulated CPUs per boot, FORMATION_VM_PARALLEL=1 runs the two
 boots side by side, FORMATION_VM_TIMEOUT (1200 s), FORMATION_VM_ECHO=1 shows the consoles
 live, FORMATION_VM_REUSE=DIR asserts on the output of an earlier run (DIR/<boot>/guest.json)
