@@ -14,7 +14,7 @@ beside the in-process tests, which then run in the background (SCHED_IDLE, nice 
 autogroup at nice 19: make.py).
 
 Speed: FORMATION_VM_SPEED (default 0.03x: 333 ms of wall time per tick; in CI beside the
-in-process tests the robots' tick exec p99 was 40-49 ms, the README's SocketCAN section).
+in-process tests the robots' tick exec p99 was 31-49 ms, the README's SocketCAN section).
 FORMATION_VM_SMP (default 2) emulated CPUs per boot, FORMATION_VM_PARALLEL=1 runs the two
 boots side by side, FORMATION_VM_TIMEOUT (1200 s), FORMATION_VM_ECHO=1 shows the consoles
 live, FORMATION_VM_REUSE=DIR asserts on the output of an earlier run (DIR/<boot>/guest.json)
