@@ -284,13 +284,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     def on_term(*_) -> None:
         # a router keeps no records: if closing its session hangs (its clients going at
         # the same moment, a loaded host), it still ends within ROUTER_CLOSE_GRACE, so a
-        # SIGTERM (the launcher's PDEATHSIG among them) always ends it
+        # SIGINT (the launcher's first) or SIGTERM (its second, and its PDEATHSIG) always
+        # ends it; the timer starts here, before the close, whose Rust call would keep a
+        # later signal's handler from running
         if not stop.is_set():
             t = threading.Timer(ROUTER_CLOSE_GRACE, os._exit, (0,))
             t.daemon = True
             t.start()
         stop.set()
     signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, on_term)
     cfg = zenoh.Config.from_file(a.config) if a.config else None
 
     def ready(session: zenoh.Session) -> None:

@@ -181,9 +181,11 @@ sys.exit(zc.main(sys.argv[1:]))
 """
 
 
-def test_router_process_ends_on_sigterm_even_if_its_close_hangs():
-    """The launcher's PDEATHSIG is a SIGTERM: a router whose session close hangs (its
-    clients closing at the same moment on a loaded host) must still end, within its grace."""
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])
+def test_router_process_ends_on_a_signal_even_if_its_close_hangs(signame):
+    """The launcher stops its router with SIGINT, then SIGTERM (its PDEATHSIG is a SIGTERM
+    too): a router whose session close hangs (its clients closing at the same moment on a
+    loaded host) must still end, within its grace."""
     import signal
     import subprocess
     import sys
@@ -197,7 +199,7 @@ def test_router_process_ends_on_sigterm_even_if_its_close_hangs():
         threading.Thread(target=lambda: [lines.put(l) for l in proc.stdout], daemon=True).start()
         assert lines.get(timeout=10).split() == ["READY", ep]
         t0 = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(getattr(signal, signame))
         assert proc.wait(timeout=zc.ROUTER_CLOSE_GRACE + 10) == 0
         assert time.monotonic() - t0 >= zc.ROUTER_CLOSE_GRACE * 0.9   # it did wait for the close
     finally:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -124,7 +125,11 @@ def test_sigint_stops_everything_within_3s(procs, tmp_path):
     p.wait_line(lambda l: "t=" in l and float(l.split("t=")[1].split("/")[0]) >= 3.0, timeout=60)
     t0 = time.monotonic()
     os.kill(p.pid, signal.SIGINT)
-    rc = p.wait(timeout=10)
+    try:
+        rc = p.wait(timeout=10)
+    except subprocess.TimeoutExpired:        # say where the launcher was
+        raise AssertionError("launcher still running 10 s after SIGINT; output:\n"
+                             + "\n".join(p.lines[-30:])) from None
     elapsed = time.monotonic() - t0
     assert rc == 130, p.output()
     assert elapsed < 3.0, f"took {elapsed:.2f} s"
