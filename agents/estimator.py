@@ -15,7 +15,7 @@ import threading
 import numpy as np
 
 from formation.core.agent import State
-from formation.core.leader_estimate import ACCEPTED, PoseGate, PoseLimits, predict
+from formation.core.leader_estimate import ACCEPTED, PoseGate, PoseLimits, predict_xy
 from formation.core.pose_filter import PoseFilter
 from protocol.can_codec import axis_to_wheel
 from protocol.e2e import counter_age
@@ -51,11 +51,11 @@ def neighbour_positions(poses, now: float, horizon: float = NEIGHBOUR_HORIZON):
     its age (at most ``horizon``).  A robot whose process froze or died coasts on at
     those (v, w) (its axes apply no torque once their watchdog trips), so its last pose,
     held still, would put it where it no longer is."""
-    out = np.zeros((len(poses), 2))
-    for i, p in enumerate(poses):
-        q = predict(State(p.x, p.y, p.theta, p.v, p.w), min(max(now - p.stamp, 0.0), horizon))
-        out[i] = q.x, q.y
-    return out
+    pts = []
+    for p in poses:
+        dt = min(max(now - p.stamp, 0.0), horizon)
+        pts.append(predict_xy(p.x, p.y, p.theta, p.v, p.w, dt) if dt > 0.0 else (p.x, p.y))
+    return np.array(pts, dtype=float).reshape(-1, 2)
 
 
 class NeighbourTable(dict):

@@ -137,8 +137,10 @@ class PoseExchange:
             self.sub_poses = [self.session.declare_subscriber(keys.all_poses_key(self.team),
                                                               self._on_pose)]
         else:
+            # one concrete key per subscriber: its samples are on that key, so the id it
+            # names is bound here, not parsed from every sample's key (issue 14's lean tick)
             self.sub_poses = [self.session.declare_subscriber(keys.pose_key(self.team, rid),
-                                                              self._on_pose)
+                                                              partial(self._on_pose_of, rid))
                               for rid in sorted(self.full_ids)]
             self.follow(x, y)
 
@@ -151,8 +153,25 @@ class PoseExchange:
         return p
 
     def _on_pose(self, sample) -> None:
+        """A pose on any robot's key (the wildcard of FORMATION_POSES=all)."""
         self.counters["rx_pose"] += 1
-        p = self._decode(sample)
+        self._take_pose(self._decode(sample))
+
+    def _on_pose_of(self, key_id: int, sample) -> None:
+        """A pose on robot ``key_id``'s own key (``pose_on_key`` with the key's id known)."""
+        self.counters["rx_pose"] += 1
+        try:
+            p = Pose.decode(sample.payload)
+            if p.robot_id != key_id:
+                raise ProtocolError(f"pose of robot {p.robot_id} on key {sample.key_expr}",
+                                    "id_mismatch")
+        except ProtocolError as e:
+            self.rejects.reject("pose", e.kind, str(e))
+            self.counters["zenoh_errors"] += 1
+            return
+        self._take_pose(p)
+
+    def _take_pose(self, p) -> None:
         if p is None or p.robot_id == self.rid:
             return
         now = self.clock.now()

@@ -56,7 +56,7 @@ from agents.recorder import Recorder
 from agents.status import StatusReporter, StatusSchedule
 from formation import runtime
 from formation.core.agent import State
-from formation.core.obstacles import propagated
+from formation.core.obstacles import is_static, propagated_rows
 from formation.core.odometry import OwnEstimate
 from formation.core.params import RobotParams
 from formation.scenario import ScenarioError, load
@@ -94,6 +94,7 @@ class Robot:
                          "stale_encoder_ticks": 0, "old_bursts": 0, "rx_pose": 0, "rx_near": 0}
         self.rejects = faults.Rejects(f"robot{robot_id}")
         self.world: Obstacles | None = None
+        self._rows_of, self._rows = None, None    # a static world sample and its rows
         self.t0: float | None = None
         self.mode, self.reason, self.exit_reason = "arming", "", "running"
         self.loop: FixedRateLoop | None = None
@@ -179,9 +180,16 @@ class Robot:
         self.recorder.row(k, t, own, out)
         self.report(k, now, leader, out)
 
-    def obstacles(self, t: float):
+    def obstacles(self, t: float) -> list:
+        """The world sample's obstacles at scenario time t, as the core's rows (a static
+        world's rows built once per sample: most worlds do not move)."""
         w = self.world
-        return propagated(w.centers, w.radii, w.velocities, t - w.t)
+        if self._rows_of is w:
+            return self._rows
+        rows = propagated_rows(w.centers, w.radii, w.velocities, t - w.t)
+        if is_static(w.velocities):
+            self._rows_of, self._rows = w, rows
+        return rows
 
     def report(self, k: int, now: float, leader, out) -> None:
         """The tick's figures, status and records, after its frames and its pose are out."""

@@ -72,6 +72,8 @@ MAGIC = b"FCAN"
 VERSION = 1
 _HEADER = struct.Struct("<4sBBBBIQII")
 HEADER_SIZE = _HEADER.size
+_SENDER_AT = 12                  # the sender's offset in a record's header (<4sBBBBI, then Q)
+_SENDER_END = _SENDER_AT + 8
 _F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = 1, 2, 4, 8, 16, 32
 _FD_LENGTHS = {0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64}
 _instance = itertools.count(1)
@@ -86,6 +88,37 @@ def channel_address(channel: str) -> tuple[str, int]:
     group = f"239.255.{(h >> 8) & 0xFF}.{h & 0xFF}"
     port = 15000 + (h >> 16) % 15000
     return group, port
+
+
+SO_ATTACH_FILTER = 26           # <asm-generic/socket.h>
+
+
+def own_filter_program(sender: bytes) -> list[tuple[int, int, int, int]]:
+    """A classic BPF socket filter that drops a datagram whose first record's sender is
+    ``sender`` (8 bytes as on the wire) and passes everything else, a datagram too short
+    to hold a header included (it stays ours to count as malformed).  A UDP socket's
+    filter sees the packet from its UDP header: the payload starts at offset 8."""
+    at = 8 + _SENDER_AT
+    w1, w2 = int.from_bytes(sender[:4], "big"), int.from_bytes(sender[4:8], "big")
+    ld_len, ld_abs, jge, jeq, ret = 0x80, 0x20, 0x35, 0x15, 0x06
+    return [(ld_len, 0, 0, 0), (jge, 0, 5, 8 + HEADER_SIZE), (ld_abs, 0, 0, at),
+            (jeq, 0, 3, w1), (ld_abs, 0, 0, at + 4), (jeq, 0, 1, w2), (ret, 0, 0, 0),
+            (ret, 0, 0, 0xFFFFFFFF)]
+
+
+def _drop_own_in_kernel(sock: socket.socket, sender: bytes) -> bool:
+    """Attach :func:`own_filter_program` (Linux): our own looped-back datagrams (every
+    robot tick's torque burst) are dropped in the kernel, not queued, read and skipped;
+    False where the kernel refuses it (recv_raw still skips them by their sender)."""
+    import ctypes
+    prog = own_filter_program(sender)
+    code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *i) for i in prog))
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER,
+                        struct.pack("HP", len(prog), ctypes.addressof(code)))
+    except OSError:
+        return False
+    return True
 
 
 def channel_hash(channel: str) -> int:
@@ -176,6 +209,7 @@ class LoopbackUdpBus(can.BusABC):
         self.receive_own_messages = bool(receive_own_messages)
         self._chan = channel_hash(channel)
         self._sender = (os.getpid() << 24 | next(_instance)) & 0xFFFFFFFFFFFFFFFF
+        self._sender_bytes = struct.pack("<Q", self._sender)
         self._seq = 0
         self._peers: dict[int, int] = {}
         self._rxq: collections.deque = collections.deque()   # frames of a multi-frame datagram
@@ -201,6 +235,8 @@ class LoopbackUdpBus(can.BusABC):
             s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, self.ttl)
             s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
             s.setblocking(False)
+            self.kernel_own_filter = (not self.receive_own_messages
+                                      and _drop_own_in_kernel(s, self._sender_bytes))
         except BaseException:
             s.close()
             raise
@@ -271,11 +307,16 @@ class LoopbackUdpBus(can.BusABC):
         if self._rxq or self._filters:          # recv's queue / python-can's own filtering
             msg = self.recv(0.0)
             return None if msg is None else raw_of(msg)
+        buf, own = self._buf, None if self.receive_own_messages else self._sender_bytes
         while True:
             try:
-                n = self._sock.recv_into(self._buf)
+                n = self._sock.recv_into(buf)
             except BlockingIOError:
                 return None
+            # our own burst looped back (every tick's torque pair): skipped on its first
+            # record's sender, before any parsing (a datagram holds one sender's records)
+            if own is not None and n >= HEADER_SIZE and buf[_SENDER_AT:_SENDER_END] == own:
+                continue
             if self._accept(bytes(self._view[:n]), None):
                 return self._rawq.popleft()
 

@@ -116,13 +116,19 @@ def predict(state: State, dt: float) -> State:
     if dt <= 0.0:
         return state
     v, w, th = state.v, state.w, state.theta
+    x, y = predict_xy(state.x, state.y, th, v, w, dt)
+    return State(x, y, wrap(th + w * dt), v, w)
+
+
+def predict_xy(x: float, y: float, th: float, v: float, w: float, dt: float):
+    """The position of :func:`predict` (dt > 0), from plain floats: the robots' neighbour
+    table predicts every neighbour on every tick."""
     # the chord of the arc: length v dt sinc(w dt / 2), along the mid-arc heading; exact
     # for every w, and free of the v / w (sin - sin) cancellation at small turn rates
     half = 0.5 * w * dt
     sinc = 1.0 - half * half / 6.0 if abs(half) < 1e-4 else math.sin(half) / half
     chord, mid = v * dt * sinc, th + half
-    return State(state.x + chord * math.cos(mid), state.y + chord * math.sin(mid),
-                 wrap(th + w * dt), v, w)
+    return x + chord * math.cos(mid), y + chord * math.sin(mid)
 
 
 @dataclass(frozen=True)

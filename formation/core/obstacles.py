@@ -16,3 +16,15 @@ def propagated(centers, radii, velocities, dt: float):
     vel = np.asarray(velocities, float).reshape(-1, 2)
     return (np.asarray(centers, float).reshape(-1, 2) + vel * dt,
             np.asarray(radii, float), vel)
+
+
+def propagated_rows(centers, radii, velocities, dt: float) -> list:
+    """:func:`propagated` as the core's obstacle rows (formation.core.world.obstacle_rows),
+    from plain sequences of floats, without the arrays: the same floats (c + v dt)."""
+    return [(cx + vx * dt, cy + vy * dt, r, vx, vy)
+            for (cx, cy), r, (vx, vy) in zip(centers, radii, velocities)]
+
+
+def is_static(velocities) -> bool:
+    """No obstacle moves: the rows are the same at every time."""
+    return not any(vx or vy for vx, vy in velocities)

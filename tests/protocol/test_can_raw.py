@@ -6,6 +6,7 @@ import errno
 import math
 import os
 import random
+import select
 import socket
 import struct
 import time
@@ -21,6 +22,7 @@ from protocol.can_layout import LAYOUTS, crc8_data_id
 from protocol.e2e import E2EReceiver, crc8_p01
 from protocol.errors import ProtocolError
 from protocol.fault_bus import FaultBus
+from protocol import udp_bus
 from protocol.udp_bus import LoopbackUdpBus
 
 EFF, RTR, ERR = cc.CAN_EFF_FLAG, cc.CAN_RTR_FLAG, cc.CAN_ERR_FLAG
@@ -410,3 +412,42 @@ def test_socketcan_send_raw_many_writes_python_can_s_bytes():
     finally:
         raw_bus.socket.close()
         msg_bus.socket.close()
+
+
+def test_udp_recv_raw_skips_its_own_bursts_and_still_counts_what_is_malformed(udp):
+    """Our own looped-back burst is skipped on its sender before parsing; a short datagram
+    after it (the receive buffer still holding our header) is malformed, not ours."""
+    a, b = udp(), udp()
+    mine = [cc.encoder_estimates(4, float(i), 0.0) for i in range(3)]
+    theirs = [cc.encoder_estimates(5, float(i), 1.0) for i in range(3)]
+    a.send_raw_many([cc.raw_of(m) for m in mine])
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+    raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+    raw.sendto(b"FCAN\x01", (a.group, a.port))
+    raw.close()
+    b.send_raw_many([cc.raw_of(m) for m in theirs])
+    got = []
+    while len(got) < 3 and select.select([a], [], [], 5.0)[0]:
+        while (f := a.recv_raw()) is not None:
+            got.append(f)
+    assert got == [cc.raw_of(m) for m in theirs]
+    assert a.stats["malformed"] == 1 and a.stats["own"] == 0 and a.stats["received"] == 3
+
+
+def test_udp_own_bursts_are_dropped_in_the_kernel(udp):
+    """With the socket filter our own looped-back burst never reaches our socket: the
+    first datagram waiting after ours and a peer's is the peer's (loopback keeps the
+    order), and a peer's is never dropped, whatever its sender's low bytes."""
+    a, b = udp(), udp()
+    assert a.kernel_own_filter and b.kernel_own_filter
+    mine = [cc.raw_of(cc.encoder_estimates(4, 1.0, 0.0))]
+    theirs = [cc.raw_of(cc.encoder_estimates(5, 2.0, 0.0))]
+    for _ in range(3):
+        a.send_raw_many(mine)
+        b.send_raw_many(theirs)
+    got = []
+    while len(got) < 3 and select.select([a], [], [], 5.0)[0]:
+        got.append(a._sock.recv(65535))
+    assert [udp_bus._records(d)[0][3] for d in got] == [b._sender] * 3
+

@@ -6,9 +6,11 @@ from __future__ import annotations
 import collections
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from agents.axes import AxisSupervisor, arm_frames
 from agents.command import CommandOutput
@@ -18,6 +20,7 @@ from agents.feedback import POSE_TIMEOUT_TICKS, Feedback
 from agents.leader_input import LeaderInput, LeaderView
 from agents.poses import PoseExchange, pose_on_key
 from agents.recorder import MODE_CODES, Recorder
+from agents.robot import Robot
 from agents.status import StatusReporter, StatusSchedule
 from formation.core.agent import State
 from formation.core.obstacles import propagated
@@ -304,6 +307,31 @@ def test_obstacles_move_on_to_the_tick():
     assert c.tolist() == [[1.5, 1.0]] and r.tolist() == [0.5] and v.shape == (1, 2)
 
 
+finite = st.floats(-50.0, 50.0, allow_nan=False)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(finite, finite, st.floats(0.01, 5.0), finite, finite), max_size=6),
+       st.floats(-2.0, 2.0, allow_nan=False), st.booleans())
+def test_the_robots_obstacle_rows_are_the_cores_rows_of_the_propagated_arrays(obs, dt, still):
+    """The robot's rows, built without arrays (and kept for a static world), are the floats
+    formation.core.world.obstacle_rows makes of :func:`propagated`'s arrays."""
+    from formation.core.obstacles import is_static, propagated_rows
+    from formation.core.world import obstacle_rows
+    if still:
+        obs = [(cx, cy, r, 0.0, 0.0) for cx, cy, r, _, _ in obs]
+    centers = tuple((cx, cy) for cx, cy, _, _, _ in obs)
+    radii = tuple(r for _, _, r, _, _ in obs)
+    vels = tuple((vx, vy) for _, _, _, vx, vy in obs)
+    want = obstacle_rows(propagated(centers, radii, vels, dt))
+    assert propagated_rows(centers, radii, vels, dt) == want
+    assert is_static(vels) == all(vx == 0.0 and vy == 0.0 for vx, vy in vels)
+    robot = SimpleNamespace(world=Obstacles(1, 3.0, 3.0, centers, radii, vels), _rows_of=None,
+                            _rows=None)
+    for t in (3.0 + dt, 3.0 + 2 * dt):          # a static world's rows: kept, still equal
+        assert Robot.obstacles(robot, t) == obstacle_rows(propagated(centers, radii, vels, t - 3.0))
+
+
 # --- command output -------------------------------------------------------------------------
 def test_command_output_sends_both_torques_and_counts_a_failed_bus():
     bus, c = FakeBus(), counters()
@@ -339,6 +367,58 @@ def test_recorder_rows_and_stream(tmp_path):
     rec.close()
     topics = [topic for topic, *_ in records.read(rec.writer.path)]
     assert topics.count("/robot2/control") == 2 and topics.count("/robot2/reference") == 1
+
+
+def _recorded(tmp_path, name, batch, monkeypatch, seed=5, ticks=95, flush_at=50):
+    """A recorder streamed over random rows, a status every 37 ticks and a loop sample per
+    tick; its file's messages while it is still open after the flush at ``flush_at`` (what
+    a SIGKILL would leave) and once closed."""
+    import random
+
+    from agents import recorder as recorder_mod
+    from agents.control import Output
+    from agents.loop import LoopTiming
+    from protocol import records
+    monkeypatch.setattr(recorder_mod, "STREAM_BATCH", batch)
+    rng = random.Random(seed)
+    d = tmp_path / name
+    d.mkdir()
+    rec = Recorder(2, 1.0, RATE, d)
+    rec.writer.due = lambda: False
+    stats = LoopTiming(T, lambda x: x)
+    cut = None
+    for k in range(ticks):
+        ref = SimpleNamespace(x=rng.uniform(-5, 5), y=rng.uniform(-5, 5), theta=rng.uniform(-3, 3),
+                              v=rng.random(), w=rng.random())
+        cmd = SimpleNamespace(ref=ref, s1=rng.random(), s2=rng.random(), done=rng.random() < 0.1)
+        out = Output(rng.random(), rng.random(), "run", "", cmd if rng.random() < 0.8 else None,
+                     rng.random())
+        own = State(rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-3, 3), rng.random(), 0.0)
+        if rng.random() < 0.7:
+            rec.leader_age(k, rng.random() * 0.01)
+        rec.row(k, k * T, own, out)
+        stats.add(k * T, k * T + 1e-4, 2e-4)
+        rec.writer.due = (lambda: True) if k == flush_at else (lambda: False)
+        rec.stream_tick(k, out.ferr, "run", stats)
+        if k == flush_at:
+            cut = list(records.read(rec.writer.path))
+        if k % 37 == 36:
+            rec.stream_status(k * T, "run", "", 0, {"can_rx": k})
+    rec.close()
+    return cut, list(records.read(rec.writer.path))
+
+
+def test_the_batched_stream_is_the_stream_of_one_tick_at_a_time(tmp_path, monkeypatch):
+    """Rows written ten ticks at a time: the same messages in the same order as tick by
+    tick (status and loop messages between them included), and a flush still puts every
+    row up to its tick on disk, so a SIGKILL loses no more than before."""
+    for seed in (5, 6, 7):
+        cut1, all1 = _recorded(tmp_path, f"one{seed}", 1, monkeypatch, seed)
+        cut10, all10 = _recorded(tmp_path, f"ten{seed}", 10, monkeypatch, seed)
+        assert all10 == all1 and cut10 == cut1
+        controls = [json_k for topic, _, _, data in cut10 if topic == "/robot2/control"
+                    for json_k in [__import__("json").loads(data)["k"]]]
+        assert controls == list(range(51))
 
 
 # --- status ---------------------------------------------------------------------------------
@@ -392,6 +472,18 @@ def test_pose_exchange_callbacks_share_the_decode_and_check():
     assert c["zenoh_errors"] == 2 and 1 not in ex.poses and not li.link.inbox
     ex._on_pose(Sample(keys.pose_key("t", 1), forged))
     assert ex.poses[1].seq == 5 and len(li.link.inbox) == 1
+    # the subscribers of the full-rate keys know their key's id: the same checks
+    session = FakeSession()
+    ex, li, c = exchange(session=session)
+    ex.subscribe(*SCN.robot_by_id(2).start[:2])
+    on_own, on_leader = session.subs[keys.pose_key("t", 2)], session.subs[keys.pose_key("t", 1)]
+    on_own(Sample(keys.pose_key("t", 2), forged))                # id 1 on our own key
+    on_leader(Sample(keys.pose_key("t", 1), b"\x00garbage"))
+    assert c["zenoh_errors"] == 2 and 1 not in ex.poses and not li.link.inbox
+    assert {k: v for k, v in ex.rejects.snapshot().items() if k.startswith("rej_pose_")} == \
+        {"rej_pose_id_mismatch": 1, "rej_pose_not_msgpack": 1}
+    on_leader(Sample(keys.pose_key("t", 1), forged))
+    assert ex.poses[1].seq == 5 and len(li.link.inbox) == 1 and c["rx_pose"] == 3
     ex._on_near(Sample(near_key, Pose(3, 9, 0.0, 5.0, 6.0, 0.7, 0.0, 0.0, "run").encode()))
     assert ex.poses[3].seq == 9
 
