@@ -12,8 +12,6 @@ from __future__ import annotations
 import math
 import threading
 
-import numpy as np
-
 from formation.core.agent import State
 from formation.core.leader_estimate import ACCEPTED, PoseGate, PoseLimits, predict_xy
 from formation.core.pose_filter import PoseFilter
@@ -45,8 +43,9 @@ def wheel_sample(right, left) -> tuple[float, float, float, float]:
 NEIGHBOUR_HORIZON = 1.0     # clock s: the Zenoh lease; older poses are not predicted further
 
 
-def neighbour_positions(poses, now: float, horizon: float = NEIGHBOUR_HORIZON):
-    """(n, 2) positions of the other robots at clock time ``now`` for the safety filter:
+def neighbour_positions(poses, now: float, horizon: float = NEIGHBOUR_HORIZON) -> list:
+    """[(x, y), ...] of the other robots at clock time ``now`` for the safety filter (the
+    core takes pairs as it takes a (K, 2) array, and iterates them as pairs anyway):
     each robot's newest pose predicted along its unicycle arc at the pose's (v, w) over
     its age (at most ``horizon``).  A robot whose process froze or died coasts on at
     those (v, w) (its axes apply no torque once their watchdog trips), so its last pose,
@@ -55,7 +54,7 @@ def neighbour_positions(poses, now: float, horizon: float = NEIGHBOUR_HORIZON):
     for p in poses:
         dt = min(max(now - p.stamp, 0.0), horizon)
         pts.append(predict_xy(p.x, p.y, p.theta, p.v, p.w, dt) if dt > 0.0 else (p.x, p.y))
-    return np.array(pts, dtype=float).reshape(-1, 2)
+    return pts
 
 
 class NeighbourTable(dict):

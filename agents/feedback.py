@@ -33,6 +33,9 @@ class Feedback:
         self.left, self.right = cc.axis_nodes(robot_id)
         self.nodes = (self.left, self.right)
         self.pose_id = cc.POSE_BASE_ID | robot_id
+        # the frames of every tick from our own axes, decoded without the id lookup
+        self.decoders = cc.raw_decoders(node << 5 | cmd for node in self.nodes
+                                        for cmd in (cc.CMD_GET_ENCODER_ESTIMATES, cc.CMD_HEARTBEAT))
         self.counters = counters
         self.rejects = rejects
         self.hb: dict[int, tuple[int, int, float]] = {}          # node -> (error, state, t)
@@ -49,18 +52,23 @@ class Feedback:
     def drain(self, now: float) -> None:
         """Every frame waiting on the bus, at clock time ``now`` (raw frames: no can.Message)."""
         recv = raw_receiver(self.bus)
-        counters, pose_id = self.counters, self.pose_id
+        counters, pose_id, decoders = self.counters, self.pose_id, self.decoders
         while True:
             frame = recv()
             if frame is None:
                 return
             counters["can_rx"] += 1
             can_id, dlc, data = frame
+            fast = decoders.get(can_id)
             try:
-                if cc.raw_id(can_id) == pose_id:
+                if fast is not None and dlc == fast[2] and len(data) == dlc:
+                    name, node, _, decode = fast          # our axes' frames: no id lookup
+                    sig = decode(data)
+                elif cc.raw_id(can_id) == pose_id:
                     self._fix(frame, now)
                     continue
-                name, node, sig = cc.decode_raw(can_id, dlc, data)
+                else:
+                    name, node, sig = cc.decode_raw(can_id, dlc, data)
             except ProtocolError as e:
                 counters["can_errors"] += 1
                 self.rejects.reject("can", e.kind, str(e))

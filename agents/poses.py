@@ -217,8 +217,8 @@ class PoseExchange:
         if added or removed:
             self.counters["near_resubscribes"] = self.counters.get("near_resubscribes", 0) + 1
 
-    def neighbours_now(self, now: float):
-        """(K, 2) positions of the other robots now for the safety filter; a neighbour
+    def neighbours_now(self, now: float) -> list:
+        """[(x, y), ...] of the other robots now for the safety filter; a neighbour
         heard only on the near keys that is stale and predicted outside our cells is
         forgotten (it left; its pose gate stays, so it is checked as before on return)."""
         with self.poses.lock:
@@ -226,16 +226,15 @@ class PoseExchange:
         pts = neighbour_positions(others, now)
         hood = self.hood
         if hood is not None:
-            gone = [p.robot_id for i, p in enumerate(others)
-                    if p.robot_id not in self.full_ids and now - p.stamp > self.near_stale
-                    and not hood.covers(pts[i, 0], pts[i, 1])]
+            full, stale = self.full_ids, self.near_stale
+            gone = [p.robot_id for p, (x, y) in zip(others, pts)
+                    if p.robot_id not in full and now - p.stamp > stale and not hood.covers(x, y)]
             if gone:
                 with self.poses.lock:
                     for rid in gone:
                         self.poses.pop(rid, None)
                 self.counters["near_forgotten"] = self.counters.get("near_forgotten", 0) + len(gone)
-                keep = [i for i, p in enumerate(others) if p.robot_id not in gone]
-                pts = pts[keep]
+                pts = [xy for p, xy in zip(others, pts) if p.robot_id not in gone]
         return pts
 
     def followers_heard(self, now: float) -> dict[int, State] | None:

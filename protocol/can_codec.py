@@ -104,6 +104,7 @@ ODrive's ``AxisState``), ``CONTROL_MODE_TORQUE_CONTROL = 1``, ``INPUT_MODE_PASST
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import can
 from cantools.database.errors import EncodeError
@@ -412,6 +413,19 @@ def decode_raw(can_id: int, dlc: int, data: bytes, verify_crc: bool = True) -> t
     if lay.e2e and verify_crc and not _crc_matches(arb, lay, data):
         raise ProtocolError(f"{lay.name} (id 0x{arb:03X}) CRC mismatch", "wrong_crc")
     return lay.name, ident, _decode(lay, data)
+
+
+def raw_decoders(can_ids) -> dict[int, tuple[str, int, int, object]]:
+    """can_id -> (name, ident, length, decode) of plain (not E2E) data frames the DBC knows,
+    for a receiver's hot path: ``decode(data)`` of a payload of exactly ``length`` bytes
+    is :func:`decode_raw`'s signals (or its ProtocolError); any other frame, or length,
+    goes through :func:`decode_raw`, which names what is wrong."""
+    out = {}
+    for can_id in can_ids:
+        lay, ident, _ = _lookup_raw(can_id)
+        if not lay.e2e:
+            out[can_id] = (lay.name, ident, lay.length, partial(_decode, lay))
+    return out
 
 
 def decode_e2e_raw(can_id: int, dlc: int, data: bytes, receiver: E2EReceiver, now: float):

@@ -40,17 +40,19 @@ class Trail:
         (straight back along ``theta`` beyond the stored trail)."""
         px, py = x, y
         left = dist
-        heading = theta
+        hx = hy = None                         # the last segment walked (its heading: once)
         for qx, qy in reversed(self.pts):
-            seg = math.hypot(px - qx, py - qy)
+            dx, dy = px - qx, py - qy
+            seg = math.hypot(dx, dy)
             if seg < 1e-9:
                 continue
-            heading = math.atan2(py - qy, px - qx)
             if seg >= left:
                 f = left / seg
-                return px + f * (qx - px), py + f * (qy - py), heading
+                return px + f * (qx - px), py + f * (qy - py), math.atan2(dy, dx)
+            hx, hy = dx, dy
             left -= seg
             px, py = qx, qy
+        heading = theta if hx is None else math.atan2(hy, hx)
         return px - left * math.cos(heading), py - left * math.sin(heading), heading
 
 

@@ -54,3 +54,37 @@ def test_neighbour_prefilter_changes_no_safety_filter_output():
                 a = f.desired_velocity(motion, [], near[i])
                 b = f.desired_velocity(motion, [], pts[:i] + pts[i + 1:])
                 assert a == b, (n, i)
+
+
+def _trail_point_plain(pts, x, y, theta, dist):
+    """Trail.point as it was written first: the heading of every segment walked."""
+    import math
+    px, py, left, heading = x, y, dist, theta
+    for qx, qy in reversed(pts):
+        seg = math.hypot(px - qx, py - qy)
+        if seg < 1e-9:
+            continue
+        heading = math.atan2(py - qy, px - qx)
+        if seg >= left:
+            f = left / seg
+            return px + f * (qx - px), py + f * (qy - py), heading
+        left -= seg
+        px, py = qx, qy
+    return px - left * math.cos(heading), py - left * math.sin(heading), heading
+
+
+def test_trail_point_takes_one_heading_and_gives_the_plain_walks_point():
+    from formation.core.trail import Trail
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        tr = Trail()
+        x, y, th = rng.uniform(-5, 5, 3)
+        for _ in range(int(rng.integers(0, 120))):
+            th += rng.normal(0, 0.2)
+            x, y = x + 0.06 * np.cos(th), y + 0.06 * np.sin(th)
+            tr.add(float(x), float(y))
+            if rng.random() < 0.05:
+                tr.pts.append(tr.pts[-1])                  # a repeated point (no heading)
+        qx, qy, qth = (float(v) for v in rng.uniform(-5, 5, 3))
+        for dist in (0.0, float(rng.uniform(0, 3)), float(rng.uniform(3, 12))):
+            assert tr.point(qx, qy, qth, dist) == _trail_point_plain(tr.pts, qx, qy, qth, dist)

@@ -3,6 +3,8 @@ neighbour table gate forged poses, log each rejected kind once through Rejects a
 it for the status."""
 import io
 
+import numpy as np
+
 from agents.estimator import NeighbourTable, neighbour_positions
 from agents.faults import LeaderLink, Rejects
 from formation.scenario import parse
@@ -62,7 +64,7 @@ def test_neighbour_table_keeps_forged_poses_out_of_the_safety_filter():
         for rid in (1, 3):
             assert table.offer(pose(rid, k, y=float(rid)), now, rej)
             assert not table.offer(pose(rid, k, y=rid + 3.0, seq_add=1_000_000), now, rej)
-        pts = neighbour_positions(list(table.values()), now)
+        pts = np.asarray(neighbour_positions(list(table.values()), now))
         assert abs(pts[:, 1] - [1.0, 3.0]).max() < 1e-9
     snap = rej.snapshot()
     assert snap == {"rej_neighbour_pose_implausible": 600}, snap

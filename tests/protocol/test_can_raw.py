@@ -83,6 +83,28 @@ def test_decode_raw_equals_decode_on_random_frames():
     assert kinds >= {"ok", "unknown_id", "remote_frame", "wrong_dlc", "wrong_crc", "out_of_range"}
 
 
+def test_raw_decoders_decode_as_decode_raw_does():
+    """The receivers' table (every plain frame of two axes): each entry's decode of a
+    payload of its length is decode_raw's result, error kind and text included; E2E frames
+    are not in it."""
+    rng = random.Random(4)
+    ids = [node << 5 | cmd for node in (5, 6) for cmd in range(0x20)]
+    ids = [i for i in ids if outcome(cc.decode_raw, i, 0, b"")[1:2] != ("unknown_id",)]
+    table = cc.raw_decoders(ids)
+    assert {cc.CMD_GET_ENCODER_ESTIMATES, cc.CMD_HEARTBEAT} <= {i & 0x1F for i in table}
+    assert all(not cc._ODRIVE_LAYOUT[i & 0x1F].e2e for i in table)
+    kinds = set()
+    for _ in range(5000):
+        can_id = rng.choice(sorted(table))
+        name, ident, n, decode = table[can_id]
+        data = bytes(rng.getrandbits(8) for _ in range(n))
+        want = outcome(cc.decode_raw, can_id, n, data)
+        got = outcome(lambda: (name, ident, decode(data)))
+        assert got == want, (hex(can_id), data)
+        kinds.add(want[0] if want[0] == "ok" else want[1])
+    assert "ok" in kinds
+
+
 def test_decode_e2e_raw_equals_decode_e2e_and_moves_the_receiver_alike():
     rng = random.Random(3)
     a, b = E2EReceiver(timeout=0.1, max_delta=10), E2EReceiver(timeout=0.1, max_delta=10)

@@ -132,13 +132,13 @@ def test_neighbour_positions_follow_the_coasting_arc_up_to_the_horizon():
     last = Pose(4, 1, 10.0, *plant.state[0].tolist(), "run")
     for _ in range(500):                                  # 0.5 s at 1 kHz
         plant.step(np.zeros((1, 2)), 1e-3)
-    got = neighbour_positions([last], now=10.5)
+    got = np.asarray(neighbour_positions([last], now=10.5))
     assert np.hypot(*(got[0] - plant.state[0, :2])) < 1e-3          # where it is, not was
     assert np.hypot(*(np.array([last.x, last.y]) - plant.state[0, :2])) > 0.35
     far = neighbour_positions([last], now=100.0)                     # dead long ago: held
     assert np.allclose(far, neighbour_positions([last], now=10.0 + 1.0))
     assert np.allclose(neighbour_positions([last], now=9.0), [[last.x, last.y]])   # future stamp
-    assert neighbour_positions([], now=1.0).shape == (0, 2)
+    assert neighbour_positions([], now=1.0) == []
 
 
 def test_a_sample_arriving_while_the_robot_is_built_is_handled():
