@@ -2,6 +2,11 @@
 
     python -m benchmarks.scale [--sizes 3,6,10,15,20,25] [--duration 60] [--out DIR]
                                [--poses near|all|near,all] [--speed X] [--json FILE]
+                               [--scenario FILE]
+
+``--scenario FILE`` runs that scenario's team (e.g. scenarios/two-chains-16.toml, the
+sixteen processes of issue 14's bar) with the same baselines alongside, instead of the V
+formations.
 
 Per size it also reports the pose samples received per robot per (clock) second
 (``rx_per_robot_per_s``, issue 14); ``--poses all`` runs the robots with every pose at
@@ -349,9 +354,10 @@ def run_size(n: int, duration: float, out: Path, rate_hz: float = 100.0, age: st
 def search(sizes=(3, 6, 10, 15, 20, 25), duration: float = 60.0, out: Path | None = None,
            age: str = "pub_rx", log=print, alongside_first=None, keep_going: bool = False,
            poses: str = "near", speed: float = 1.0, floor: bool = True,
-           floor_as: int | None = None) -> dict:
+           floor_as: int | None = None, scn=None) -> dict:
     """``alongside_first``: a callable run in a thread while the first size runs (the raw
-    Zenoh baseline, so it sees the same machine load); its result is ``alongside``."""
+    Zenoh baseline, so it sees the same machine load); its result is ``alongside``.
+    ``scn``: one scenario's team instead of the V formations (``sizes`` its robot count)."""
     base = Path(out) if out else Path(tempfile.mkdtemp(prefix="bench-scale-"))
     rows = []
     along: dict = {}
@@ -368,7 +374,7 @@ def search(sizes=(3, 6, 10, 15, 20, 25), duration: float = 60.0, out: Path | Non
         try:
             sub = f"n{n}" if poses == "near" else f"n{n}-{poses}"
             r = run_size(n, duration, base / sub, age=age, poses=poses, speed=speed,
-                         floor=floor, floor_as=floor_as)
+                         floor=floor, floor_as=floor_as, scn=scn)
         finally:
             if th is not None:
                 th.join()
@@ -469,16 +475,31 @@ def main(argv=None) -> int:
     ap.add_argument("--no-floor", action="store_true", help="no floor process alongside")
     ap.add_argument("--floor-as", type=int, default=None,
                     help="the robot whose pose subscriptions the floor process copies (default 2)")
+    ap.add_argument("--scenario", default=None,
+                    help="run this scenario's team (e.g. scenarios/two-chains-16.toml, for its "
+                    "duration) instead of the V formations of --sizes")
     a = ap.parse_args(argv)
     modes = [m for m in a.poses.split(",") if m]
     if not modes or any(m not in ("near", "all") for m in modes):
         ap.error("--poses: near, all or near,all")
-    sizes = tuple(int(s) for s in a.sizes.split(","))
+    scn = None
+    if a.scenario:
+        from formation.scenario import ScenarioError, load
+        try:
+            scn = load(a.scenario)
+        except (OSError, ScenarioError) as e:
+            ap.error(f"--scenario: {e}")
+        sizes, a.duration = (len(scn.robots),), scn.duration
+    else:
+        try:
+            sizes = tuple(int(s) for s in a.sizes.split(","))
+        except ValueError:
+            ap.error(f"--sizes: comma-separated robot counts, not {a.sizes!r}")
     results = {}
     for m in modes:
         results[m] = res = search(sizes, a.duration, Path(a.out) if a.out else None, a.age,
                                   keep_going=a.keep_going, poses=m, speed=a.speed,
-                                  floor=not a.no_floor, floor_as=a.floor_as)
+                                  floor=not a.no_floor, floor_as=a.floor_as, scn=scn)
         if not a.no_floor:
             print("\n".join(table_lines(res["sizes"])))
     if len(modes) > 1 or a.json:

@@ -129,3 +129,16 @@ def test_floor_process_pulls_poses_and_reports_cpu_by_thread():
     threads = r["cpu_by_thread_s"]
     assert threads.get("main", 0) > 0 and any(t in threads for t in ("rx", "tx", "net", "acc")), threads
     assert r["cpu_loop"] is not None and 0 < r["cpu_loop"] < 1, r
+
+
+def test_scale_names_a_bad_scenario_or_sizes_in_one_line(capsys, tmp_path):
+    from benchmarks import scale
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[scenario]\nname = 3\n")
+    for argv in (["--scenario", str(tmp_path / "missing.toml")], ["--scenario", str(bad)],
+                 ["--sizes", "3,x"]):
+        with pytest.raises(SystemExit) as e:
+            scale.main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert e.value.code == 2 and err[-1].startswith("python -m benchmarks.scale: error: --")
+        assert "Traceback" not in "\n".join(err)
