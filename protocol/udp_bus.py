@@ -5,7 +5,9 @@ processes of one host with CAN semantics:
 
 * every node on a channel sees every frame of that channel; arbitration id, extended flag,
   remote/error flags and DLC are preserved;
-* a node does not receive its own frames unless ``receive_own_messages=True``;
+* a node does not receive its own frames unless ``receive_own_messages=True`` (a classic
+  BPF socket filter drops its own looped-back datagrams in the kernel, :func:`own_filter_program`;
+  where it cannot be attached they are skipped on their sender before any parsing);
 * a malformed datagram is counted (``bus.stats["malformed"]``) and skipped, it never raises
   out of ``recv``; a sequence number per sender lets the receiver count lost frames
   (``bus.stats["lost"]``), so an overload is never silent.  Measured with
