@@ -5,8 +5,8 @@ by the scenario tick k >= 0, and, when the robot streams, as three messages to
 ``robot<N>.mcap``, written at the end of every STREAM_BATCH-th tick for the ticks since
 (after the torque frames and the pose put), and before any other message, so the stream
 keeps its order; every FLUSH_EVERY wall s the rows, the loop samples since the last batch
-and a flush to the kernel, so a SIGKILL loses at most that, as before the batching.  The arrays are written at exit as ``robot<N>.npz``, a
-derived copy for older tools and benchmarks.
+and a flush to the kernel, so a SIGKILL loses at most that.  The arrays are written at
+exit as ``robot<N>.npz``, a derived copy for older tools and benchmarks.
 """
 from __future__ import annotations
 
