@@ -74,10 +74,11 @@ def own_pose(rid: int, seq: int, stamp: float, own: State, mode: str,
     return Pose(rid, seq, stamp, x, y, th, v, w, mode, fth, fom)
 
 
-def pose_on_key(key, payload) -> Pose:
+def pose_on_key(key, payload, key_id: int | None = None) -> Pose:
     """The Pose a sample on a robot's key carries; ProtocolError if it does not decode or
-    names another robot than its key (``id_mismatch``)."""
-    rid = keys.robot_id_from_key(key)
+    names another robot than its key (``id_mismatch``).  ``key_id``: the key's robot id
+    when the caller knows it (a subscriber of one concrete key), else parsed from ``key``."""
+    rid = keys.robot_id_from_key(key) if key_id is None else key_id
     p = Pose.decode(payload)
     if rid != p.robot_id:
         raise ProtocolError(f"pose of robot {p.robot_id} on key {key}", "id_mismatch")
@@ -139,14 +140,19 @@ class PoseExchange:
         else:
             # one concrete key per subscriber: its samples are on that key, so the id it
             # names is bound here, not parsed from every sample's key (issue 14's lean tick)
-            self.sub_poses = [self.session.declare_subscriber(keys.pose_key(self.team, rid),
-                                                              partial(self._on_pose_of, rid))
-                              for rid in sorted(self.full_ids)]
+            self.sub_poses = []
+            for rid in sorted(self.full_ids):
+                key = keys.pose_key(self.team, rid)
+                decode = partial(pose_on_key, key, key_id=rid)
+                self.sub_poses.append(self.session.declare_subscriber(
+                    key, partial(self._on_pose_of, decode)))
             self.follow(x, y)
 
     # --- Zenoh callbacks (zenoh threads) ------------------------------------------------
-    def _decode(self, sample) -> Pose | None:
-        p = decode_or_reject(partial(pose_on_key, sample.key_expr), sample.payload,
+    def _decode(self, sample, decode=None) -> Pose | None:
+        """``decode`` (default: pose_on_key of the sample's key) of the sample's payload, or
+        None, rejected and counted."""
+        p = decode_or_reject(decode or partial(pose_on_key, sample.key_expr), sample.payload,
                              self.rejects, "pose")
         if p is None:
             self.counters["zenoh_errors"] += 1
@@ -157,19 +163,10 @@ class PoseExchange:
         self.counters["rx_pose"] += 1
         self._take_pose(self._decode(sample))
 
-    def _on_pose_of(self, key_id: int, sample) -> None:
-        """A pose on robot ``key_id``'s own key (``pose_on_key`` with the key's id known)."""
+    def _on_pose_of(self, decode, sample) -> None:
+        """A pose on one robot's own key, ``decode`` its key's pose_on_key (id bound)."""
         self.counters["rx_pose"] += 1
-        try:
-            p = Pose.decode(sample.payload)
-            if p.robot_id != key_id:
-                raise ProtocolError(f"pose of robot {p.robot_id} on key {sample.key_expr}",
-                                    "id_mismatch")
-        except ProtocolError as e:
-            self.rejects.reject("pose", e.kind, str(e))
-            self.counters["zenoh_errors"] += 1
-            return
-        self._take_pose(p)
+        self._take_pose(self._decode(sample, decode))
 
     def _take_pose(self, p) -> None:
         if p is None or p.robot_id == self.rid:

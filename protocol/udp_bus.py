@@ -6,8 +6,8 @@ processes of one host with CAN semantics:
 * every node on a channel sees every frame of that channel; arbitration id, extended flag,
   remote/error flags and DLC are preserved;
 * a node does not receive its own frames unless ``receive_own_messages=True`` (a classic
-  BPF socket filter drops its own looped-back datagrams in the kernel, :func:`own_filter_program`;
-  where it cannot be attached they are skipped on their sender before any parsing);
+  BPF socket filter drops its own looped-back datagrams in the kernel,
+  :func:`own_filter_program`; where it cannot be attached they are parsed and skipped);
 * a malformed datagram is counted (``bus.stats["malformed"]``) and skipped, it never raises
   out of ``recv``; a sequence number per sender lets the receiver count lost frames
   (``bus.stats["lost"]``), so an overload is never silent.  Measured with
@@ -75,7 +75,6 @@ VERSION = 1
 _HEADER = struct.Struct("<4sBBBBIQII")
 HEADER_SIZE = _HEADER.size
 _SENDER_AT = 12                  # the sender's offset in a record's header (<4sBBBBI, then Q)
-_SENDER_END = _SENDER_AT + 8
 _F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = 1, 2, 4, 8, 16, 32
 _FD_LENGTHS = {0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64}
 _instance = itertools.count(1)
@@ -111,7 +110,7 @@ def own_filter_program(sender: bytes) -> list[tuple[int, int, int, int]]:
 def _drop_own_in_kernel(sock: socket.socket, sender: bytes) -> bool:
     """Attach :func:`own_filter_program` (Linux): our own looped-back datagrams (every
     robot tick's torque burst) are dropped in the kernel, not queued, read and skipped;
-    False where the kernel refuses it (recv_raw still skips them by their sender)."""
+    False where the kernel refuses it (``_accept`` still skips them)."""
     import ctypes
     prog = own_filter_program(sender)
     code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *i) for i in prog))
@@ -309,16 +308,11 @@ class LoopbackUdpBus(can.BusABC):
         if self._rxq or self._filters:          # recv's queue / python-can's own filtering
             msg = self.recv(0.0)
             return None if msg is None else raw_of(msg)
-        buf, own = self._buf, None if self.receive_own_messages else self._sender_bytes
         while True:
             try:
-                n = self._sock.recv_into(buf)
+                n = self._sock.recv_into(self._buf)
             except BlockingIOError:
                 return None
-            # our own burst looped back (every tick's torque pair): skipped on its first
-            # record's sender, before any parsing (a datagram holds one sender's records)
-            if own is not None and n >= HEADER_SIZE and buf[_SENDER_AT:_SENDER_END] == own:
-                continue
             if self._accept(bytes(self._view[:n]), None):
                 return self._rawq.popleft()
 

@@ -436,9 +436,9 @@ def test_socketcan_send_raw_many_writes_python_can_s_bytes():
         msg_bus.socket.close()
 
 
-def test_udp_recv_raw_skips_its_own_bursts_and_still_counts_what_is_malformed(udp):
-    """Our own looped-back burst is skipped on its sender before parsing; a short datagram
-    after it (the receive buffer still holding our header) is malformed, not ours."""
+def test_udp_recv_raw_never_returns_its_own_bursts_and_still_counts_what_is_malformed(udp):
+    """Our own looped-back burst is not returned; a short datagram after it (too short for
+    the kernel filter to read a sender) still reaches us and is counted malformed."""
     a, b = udp(), udp()
     mine = [cc.encoder_estimates(4, float(i), 0.0) for i in range(3)]
     theirs = [cc.encoder_estimates(5, float(i), 1.0) for i in range(3)]
@@ -472,4 +472,3 @@ def test_udp_own_bursts_are_dropped_in_the_kernel(udp):
     while len(got) < 3 and select.select([a], [], [], 5.0)[0]:
         got.append(a._sock.recv(65535))
     assert [udp_bus._records(d)[0][3] for d in got] == [b._sender] * 3
-

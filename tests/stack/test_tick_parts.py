@@ -4,6 +4,7 @@ feedback (CAN drain + E2E), estimator, axis supervisor, leader input, the core's
 from __future__ import annotations
 
 import collections
+import json
 import math
 from pathlib import Path
 from types import SimpleNamespace
@@ -416,8 +417,8 @@ def test_the_batched_stream_is_the_stream_of_one_tick_at_a_time(tmp_path, monkey
         cut1, all1 = _recorded(tmp_path, f"one{seed}", 1, monkeypatch, seed)
         cut10, all10 = _recorded(tmp_path, f"ten{seed}", 10, monkeypatch, seed)
         assert all10 == all1 and cut10 == cut1
-        controls = [json_k for topic, _, _, data in cut10 if topic == "/robot2/control"
-                    for json_k in [__import__("json").loads(data)["k"]]]
+        controls = [json.loads(data)["k"] for topic, _, _, data in cut10
+                    if topic == "/robot2/control"]
         assert controls == list(range(51))
 
 
@@ -472,10 +473,15 @@ def test_pose_exchange_callbacks_share_the_decode_and_check():
     assert c["zenoh_errors"] == 2 and 1 not in ex.poses and not li.link.inbox
     ex._on_pose(Sample(keys.pose_key("t", 1), forged))
     assert ex.poses[1].seq == 5 and len(li.link.inbox) == 1
-    # the subscribers of the full-rate keys know their key's id: the same checks
+    ex._on_near(Sample(near_key, Pose(3, 9, 0.0, 5.0, 6.0, 0.7, 0.0, 0.0, "run").encode()))
+    assert ex.poses[3].seq == 9
+
+
+def test_the_full_rate_subscribers_know_their_keys_id_and_check_alike():
     session = FakeSession()
     ex, li, c = exchange(session=session)
     ex.subscribe(*SCN.robot_by_id(2).start[:2])
+    forged = Pose(1, 5, 0.0, 5.0, 5.0, 0.7, 0.0, 0.0, "run").encode()
     on_own, on_leader = session.subs[keys.pose_key("t", 2)], session.subs[keys.pose_key("t", 1)]
     on_own(Sample(keys.pose_key("t", 2), forged))                # id 1 on our own key
     on_leader(Sample(keys.pose_key("t", 1), b"\x00garbage"))
@@ -484,8 +490,6 @@ def test_pose_exchange_callbacks_share_the_decode_and_check():
         {"rej_pose_id_mismatch": 1, "rej_pose_not_msgpack": 1}
     on_leader(Sample(keys.pose_key("t", 1), forged))
     assert ex.poses[1].seq == 5 and len(li.link.inbox) == 1 and c["rx_pose"] == 3
-    ex._on_near(Sample(near_key, Pose(3, 9, 0.0, 5.0, 6.0, 0.7, 0.0, 0.0, "run").encode()))
-    assert ex.poses[3].seq == 9
 
 
 def test_pose_exchange_retries_a_cell_it_could_not_subscribe():
