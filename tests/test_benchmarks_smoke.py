@@ -142,3 +142,81 @@ def test_scale_names_a_bad_scenario_or_sizes_in_one_line(capsys, tmp_path):
         err = capsys.readouterr().err.strip().splitlines()
         assert e.value.code == 2 and err[-1].startswith("python -m benchmarks.scale: error: --")
         assert "Traceback" not in "\n".join(err)
+
+
+def _patched(env_skip: str | None) -> list[str]:
+    """The names of the tick parts a process started like a tick_parts launch has."""
+    import os
+    env = {k: v for k, v in os.environ.items() if k not in ("FORMATION_TICK_SKIP", "PYTHONPATH")}
+    env["PYTHONPATH"] = str(ROOT / "benchmarks" / "tick_skip")
+    if env_skip is not None:
+        env["FORMATION_TICK_SKIP"] = env_skip
+    code = ("import agents.control as c, agents.recorder as r; "
+            "print(c.Control.step.__name__, r.Recorder.row.__name__, r.Recorder.stream_tick.__name__)")
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, check=True,
+                          capture_output=True, text=True).stdout.split()
+
+
+def test_tick_parts_leave_out_only_what_they_name_and_nothing_without_the_variable():
+    assert _patched(None) == ["step", "row", "stream_tick"]
+    assert _patched("") == ["step", "row", "stream_tick"]
+    assert _patched("core") == ["_sparse_step", "row", "stream_tick"]
+    assert _patched("records") == ["step", "_nothing", "_nothing"]
+    assert _patched("core,records") == ["_sparse_step", "_nothing", "_nothing"]
+
+
+def test_the_sparse_core_steps_every_core_every_th_tick_and_repeats_its_output():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        "tick_skip_site", ROOT / "benchmarks" / "tick_skip" / "sitecustomize.py")
+    calls = []
+
+    class Fake:
+        def step(self, t, *rest):
+            calls.append(t)
+            return ("out", t)
+
+    import os
+    from agents import control
+    saved, os.environ["FORMATION_TICK_SKIP"] = os.environ.get("FORMATION_TICK_SKIP"), "core"
+    real = control.Control.step
+    try:
+        control.Control.step = Fake.step          # what the hook wraps
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        wrapped = control.Control.step
+        c = Fake()
+        outs = [wrapped(c, k, None, None, None, None, None) for k in range(2 * mod.CORE_EVERY + 1)]
+    finally:
+        control.Control.step = real
+        if saved is None:
+            os.environ.pop("FORMATION_TICK_SKIP", None)
+        else:
+            os.environ["FORMATION_TICK_SKIP"] = saved
+    every = mod.CORE_EVERY
+    assert calls == [0, every, 2 * every]
+    assert outs[every - 1] == ("out", 0) and outs[every] == ("out", every)
+
+
+def test_tick_parts_names_a_bad_variant_in_one_line(capsys):
+    from benchmarks import tick_parts
+    assert tick_parts.main(["--variants", "full,nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nope" in err[0] and "Traceback" not in err[0]
+
+
+def test_sim_speed_split_times_the_core_apart_and_puts_agent_step_back():
+    from benchmarks import sim_speed
+    from formation.core.agent import Agent
+    from formation.generate import v_formation
+    step = Agent.step
+    r = sim_speed.measure(v_formation(3, duration=2.0), 2.0, split=True)
+    assert Agent.step is step
+    assert 0 < r["core_us_per_robot_tick"] < r["us_per_robot_tick"]
+    assert math.isclose(r["core_us_per_robot_tick"] + r["rest_us_per_robot_tick"],
+                        r["us_per_robot_tick"], rel_tol=1e-9)
+    assert math.isclose(r["rest_over_plant"] * r["plant_us_per_robot_tick"],
+                        r["rest_us_per_robot_tick"], rel_tol=1e-9)
+    with pytest.raises(SystemExit) as e:
+        sim_speed.main(["--sizes", "3,x"])
+    assert e.value.code == 2
