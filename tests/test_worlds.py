@@ -98,6 +98,16 @@ def test_field_minimum_on_an_open_way_world_succeeds(family, seed):
     _succeeds(family, seed)
 
 
+# the only two failures of seeds 0-99 of every family and crossing 100-299: a follower
+# on a disc's margin with a robot ahead of it (team-92), and one whose way home ran past
+# its own follower (crossing-234): the safety filter's in-order pushes left u heading
+# into the first condition, the speed bound along that heading was 0, and the robot stood
+# there for good (tests/core/test_barrier_filter.py)
+@pytest.mark.parametrize("family,seed", [("team", 92), ("crossing", 234)])
+def test_conflicting_barrier_conditions_world_succeeds(family, seed):
+    _succeeds(family, seed)
+
+
 def _succeeds(family, seed):
     scn = worlds.world(family, seed)
     r = sim.run(scn)

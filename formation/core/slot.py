@@ -168,22 +168,76 @@ def obstacles_near(x: float, y: float, obstacles, body: float, margin: float) ->
 def barrier_filter(ux: float, uy: float, near) -> tuple[float, float, bool]:
     """Apply the barrier conditions in ``near`` in order, each to the u left by the
     previous one: n . (u - v_o) >= -closing_limit(h), a violation fixed by the smallest
-    push along n.  Returns (ux, uy, whether any condition changed u)."""
+    push along n.  Returns (ux, uy, whether any condition changed u).
+
+    A later push can undo an earlier condition (two that pull apart: a disc beside a
+    robot).  The u left then heads into the first, and the speed bound along the
+    heading stops the robot there for good (team-92: a follower on a disc's margin with a
+    robot ahead of it).  So where the in-order u leaves a condition unmet, u is instead
+    the nearest to the desired one that meets them all (``nearest_meeting_all``); where
+    none meets them all, the in-order u stays."""
     filtered = False
+    ux0, uy0 = ux, uy
+    conds = conditions(near)
+    for nx, ny, need, ovx, ovy in conds:
+        rate = nx * (ux - ovx) + ny * (uy - ovy)
+        if rate < need:                      # the smallest push along n
+            ux += (need - rate) * nx
+            uy += (need - rate) * ny
+            filtered = True
+    if filtered and not meets_all(ux, uy, conds):
+        best = nearest_meeting_all(ux0, uy0, conds)
+        if best is not None:
+            ux, uy = best
+    return ux, uy, filtered
+
+
+MEET_TOLERANCE = 1e-9      # m/s: a condition short by no more than this is met
+
+
+def conditions(near) -> list[tuple[float, float, float, float, float]]:
+    """The barrier conditions in ``near`` within SENSE_RANGE, as (nx, ny, need, ovx,
+    ovy): u must have n . (u - v_o) >= need."""
+    out = []
     hypot = math.hypot
     for dx, dy, reach, ovx, ovy, brake in near:
         dc = hypot(dx, dy)
         h = dc - reach
         if h > SENSE_RANGE or dc < 1e-9:
             continue
-        nx, ny = dx / dc, dy / dc
-        rate = nx * (ux - ovx) + ny * (uy - ovy)
         need = -GAMMA * h if brake <= 0.0 else -closing_limit(h, brake)
-        if rate < need:                      # the smallest push along n
-            ux += (need - rate) * nx
-            uy += (need - rate) * ny
-            filtered = True
-    return ux, uy, filtered
+        out.append((dx / dc, dy / dc, need, ovx, ovy))
+    return out
+
+
+def meets_all(ux: float, uy: float, conds) -> bool:
+    return all(nx * (ux - ovx) + ny * (uy - ovy) >= need - MEET_TOLERANCE
+               for nx, ny, need, ovx, ovy in conds)
+
+
+def nearest_meeting_all(ux: float, uy: float, conds) -> tuple[float, float] | None:
+    """The u nearest to (ux, uy) that meets every condition, None if none does.  Each
+    is a half-plane n . u >= need + n . v_o; in 2-D the nearest point lies on at most
+    two of their boundaries: the projection onto one, or the corner of two, whichever
+    meets all and is nearest (a handful of conditions, so trying them all is cheap)."""
+    halves = [(nx, ny, need + nx * ovx + ny * ovy) for nx, ny, need, ovx, ovy in conds]
+    best, best_d = None, math.inf
+    for nx, ny, c in halves:                 # one condition active
+        short = c - (nx * ux + ny * uy)
+        if short > 0.0 and short * short < best_d:
+            px, py = ux + short * nx, uy + short * ny
+            if meets_all(px, py, conds):
+                best, best_d = (px, py), short * short
+    for i, (ax, ay, ca) in enumerate(halves):  # two active: their corner
+        for bx, by, cb in halves[i + 1:]:
+            det = ax * by - ay * bx
+            if abs(det) < 1e-12:
+                continue
+            px, py = (ca * by - ay * cb) / det, (ax * cb - ca * bx) / det
+            d = (px - ux) ** 2 + (py - uy) ** 2
+            if d < best_d and meets_all(px, py, conds):
+                best, best_d = (px, py), d
+    return best
 
 
 def robots_near(x: float, y: float, neighbours, body: float, margin: float,
@@ -331,7 +385,8 @@ class FollowerPlanner:
         ``neighbours``: (K, 2) xy of the other robots, an array or a list of pairs.
         Obstacles and robots near the reference (per axis) each give one barrier
         condition; the conditions are applied in that order, each to the u left by the
-        previous one (so the order is part of the result)."""
+        previous one (so the order is part of the result), unless that leaves one unmet
+        (barrier_filter)."""
         sx, sy, fvx, fvy, _ = motion
         x, y = self.x, self.y
         if way is None:
