@@ -220,3 +220,29 @@ def test_sim_speed_split_times_the_core_apart_and_puts_agent_step_back():
     with pytest.raises(SystemExit) as e:
         sim_speed.main(["--sizes", "3,x"])
     assert e.value.code == 2
+
+
+def test_worlds_diff_counts_changed_worlds_and_outcomes(tmp_path, capsys):
+    from benchmarks import worlds_diff
+
+    def world(name, cause=None, ttg=10.0, med=0.01):
+        return {"world": name, "family": name.split("-")[0], "cause": cause, "sim_time": 20.0,
+                "time_to_goal": ttg, "final_distance_to_goal": 0.1, "commanded_median": [med],
+                "commanded_max": [0.1], "nominal_max": [0.2]}
+    before = [world("team-1"), world("team-2", "stalled", None), world("clutter-3")]
+    after = [world("team-1"), world("team-2", None, 12.0), world("clutter-3", med=0.02)]
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps({"worlds": before}))
+    b.write_text(json.dumps({"worlds": after}))
+    r = worlds_diff.compare([(str(a), str(b))])
+    assert r["worlds"] == 3 and r["changed"] == {"clutter": ["clutter-3"], "team": ["team-2"]}
+    assert r["outcome_changed"] == [("team-2", "stalled", None)]
+    assert r["deltas"]["worst_median"] == [pytest.approx(0.01)]
+    assert worlds_diff.main([str(a), str(b)]) == 0
+    assert "2 of 3 worlds changed" in capsys.readouterr().out
+    assert worlds_diff.main([str(a)]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    with pytest.raises(SystemExit) as e:
+        worlds_diff.main([str(tmp_path / "missing.json"), str(b)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "missing.json" in err[0]
