@@ -53,13 +53,10 @@ def run_variant(name: str, size: int, duration: float, out: Path) -> dict:
 
 
 def line(name: str, r: dict) -> str:
-    f = r.get("floor_alongside") or {}
-    th = lambda d: " / ".join(scale._f((d or {}).get(k), "{:.1%}") for k in ("main", "python", "rx", "tx"))
+    """benchmarks.scale's table row of the run, after the variant, with the bare loop's
+    overruns."""
     b = r.get("bare_loop_alongside") or {}
-    return (f"| {name} | {r['overruns_total']} / {r.get('ticks_total')} "
-            f"| {scale._f(r['cpu_per_robot_mean'], '{:.1%}')} ({th(r.get('cpu_per_robot_by_thread'))}) "
-            f"| {scale._f(f.get('cpu'), '{:.1%}')} ({th(f.get('cpu_by_thread'))}) "
-            f"| {scale._f(r.get('cpu_robot_over_floor'), '{:.2f}x')} | {b.get('overruns')} |")
+    return f"| {name} {scale.table_lines([r])[2]} {b.get('overruns')} |"
 
 
 def main(argv=None) -> int:
@@ -79,9 +76,9 @@ def main(argv=None) -> int:
         return 2
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-tick-parts-"))
     print(f"N = {args.size}, {args.duration:g} s a run, {args.rounds} round(s); runs in {base}")
-    print("| variant | robot overruns / ticks | CPU per robot (main / python / rx / tx) "
-          "| floor CPU (main / python / rx / tx) | robot / floor | bare loop overruns |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    head, rule = scale.table_lines([])
+    print(f"| variant {head} bare loop overruns |")
+    print(f"| --- {rule} --- |")
     runs: list[dict] = []
     for k in range(args.rounds):
         order = names[k % len(names):] + names[:k % len(names)]

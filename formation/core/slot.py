@@ -125,15 +125,10 @@ def speed_bound(near, ct: float, st: float) -> float:
     u, so u meeting n . (u - v_o) >= -gamma h does not make the robot's own motion meet
     it (while it turns toward u it may still head into the other)."""
     bound = math.inf
-    for dx, dy, reach, ovx, ovy, brake in near:
-        dc = math.hypot(dx, dy)
-        h = dc - reach
-        if h > SENSE_RANGE or dc < 1e-9:
-            continue
-        nx, ny = dx / dc, dy / dc
+    for nx, ny, need, ovx, ovy in conditions(near):     # -need: the closing limit
         toward = -(nx * ct + ny * st)              # > 0: the heading closes the distance
         if toward > 1e-9:
-            bound = min(bound, max(0.0, (closing_limit(h, brake) + nx * ovx + ny * ovy) / toward))
+            bound = min(bound, max(0.0, (-need + nx * ovx + ny * ovy) / toward))
     return bound
 
 
